@@ -215,7 +215,10 @@ class Steps:
 def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, steps: Steps = Steps()) -> EtlResult:
     """Builds a private copy of ngsim.duckdb, runs every step in it and publishes it atomically."""
     from pipelines.ingest import file_sha256, list_raw_files
+    from pipelines.memory import tune_process_memory
     from pipelines.stages import STAGES
+
+    tune_process_memory()
 
     raw_dir = Path(raw_dir).resolve()
     if not raw_dir.is_dir():

@@ -4,15 +4,27 @@
 matrix (frame; Local_X; Local_Y) of that vehicle's rows in the split, empty ``[]`` for absent vehicles.
 Loaders such as CS-LSTM's ``scipy.io.loadmat(f)['traj']``, ``['tracks']``, ``T[dsId-1][vehId-1]`` read them
 unchanged.
+
+Each file is a MAT v5 file (little-endian, zlib-compressed variables): scipy encodes the header and ``tracks``
+(small); ``traj`` (up to ~7 M rows, 1.3 GB uncompressed) is appended as one compressed variable streamed from
+samples.parquet column by column, so no full copy of the matrix is ever in memory. Decompressed, each variable
+is byte for byte what ``scipy.io.savemat(..., do_compression=True)`` writes.
 """
 
 from __future__ import annotations
 
+import io
 import os
+import struct
+import zlib
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import polars as pl
+import pyarrow.parquet as pq
 import scipy.io
 
 from schemas.splits import SAMPLE_COLUMNS
@@ -20,10 +32,29 @@ from schemas.warehouse import Warehouse
 
 MAT_NAMES = {"train": "TrainSet.mat", "val": "ValSet.mat", "test": "TestSet.mat"}
 DATASET_ROWS = 6
+TRAJ_NAME = b"traj"
+TRAJ_WIDTH = len(SAMPLE_COLUMNS)
+
+# MathWorks, "MAT-File Format", R2024 documentation: data types table, array classes, and miCOMPRESSED.
+MI_INT8 = 1
+MI_INT32 = 5
+MI_UINT32 = 6
+MI_SINGLE = 7
+MI_MATRIX = 14
+MI_COMPRESSED = 15
+MX_SINGLE_CLASS = 7
+MAX_ELEMENT_BYTES = 2**32 - 1  # byte counts in element tags are uint32
+ZLIB_LEVEL = 1
+"""zlib's fastest level, not scipy's default 6: on the full-scale splits it compressed traj 1.9x faster into
+files ~10 % larger, and the float track coordinates 3x faster and slightly smaller."""
+MAT_HEADER_BYTES = 128
+BATCH_ROWS = 1 << 20  # rows per Parquet read: 4 MB of float32, reused pages instead of a fresh column each time
 
 
 def traj_matrix(samples: pl.DataFrame) -> np.ndarray:
-    """The N x 47 float32 ``traj`` matrix (ids below 2^24 are exact in float32)."""
+    """The N x 47 float32 ``traj`` matrix in memory (ids below 2^24 are exact in float32).
+
+    The export streams it instead (:func:`write_traj`); this is the same content for small frames."""
     return samples.select(pl.col(list(SAMPLE_COLUMNS)).cast(pl.Float32)).to_numpy().astype(np.float32, copy=False)
 
 
@@ -35,38 +66,162 @@ def tracks_cells(tracks: pl.DataFrame, vehicles: pl.DataFrame) -> np.ndarray:
     cells.fill(empty)
     fxy = tracks.select(
         pl.col("frame_id").cast(pl.Float32), pl.col("local_x"), pl.col("local_y")
-    ).to_numpy().T.astype(np.float32)
+    ).to_numpy().T.astype(np.float32, copy=False)
     # One slice per vehicle (thousands per split), cut at the offsets of vehicles.parquet.
     for ds, vid, start, count in vehicles.select("dataset_id", "vehicle_id", "row_start", "row_count").iter_rows():
         cells[ds - 1, vid - 1] = np.ascontiguousarray(fxy[:, start:start + count])
     return cells
 
 
-def write_mat(path: Path, traj: np.ndarray, tracks: np.ndarray) -> None:
-    """savemat (compressed) to a temporary name in the same folder, then one rename."""
+# -- traj, streamed -------------------------------------------------------------------------------------------
+def _padding(nbytes: int) -> bytes:
+    return b"\0" * (-nbytes % 8)
+
+
+def _tag(mdtype: int, nbytes: int) -> bytes:
+    return struct.pack("<II", mdtype, nbytes)
+
+
+def _element(mdtype: int, data: bytes) -> bytes:
+    """A whole data element; up to 4 bytes of data use the small element format, as scipy writes them."""
+    if len(data) <= 4:
+        return struct.pack("<HH", mdtype, len(data)) + data.ljust(4, b"\0")
+    return _tag(mdtype, len(data)) + data + _padding(len(data))
+
+
+def _traj_data_bytes(rows: int) -> int:
+    return rows * TRAJ_WIDTH * 4
+
+
+def _traj_subelements(rows: int) -> bytes:
+    """Array flags, dimensions, name, and the tag of the real part: all of the matrix element before its data."""
+    nbytes = _traj_data_bytes(rows)
+    return (
+        _element(MI_UINT32, struct.pack("<II", MX_SINGLE_CLASS, 0))
+        + _element(MI_INT32, struct.pack("<ii", rows, TRAJ_WIDTH))
+        + _element(MI_INT8, TRAJ_NAME)
+        + (_tag(MI_SINGLE, nbytes) if nbytes else _element(MI_SINGLE, b""))
+    )
+
+
+def traj_element_bytes(rows: int) -> int:
+    """Byte count of the uncompressed miMATRIX element of ``traj`` (its tag excluded, as the tag counts it).
+
+    Arithmetic only, so that it also answers for row counts whose tags could not be written."""
+    nbytes = _traj_data_bytes(rows)
+    return len(_traj_subelements(0)) + nbytes + len(_padding(nbytes))
+
+
+def check_traj_size(split: str, rows: int) -> None:
+    """Raises ValueError when ``traj`` of ``rows`` rows does not fit a MAT v5 element (uint32 byte counts)."""
+    size = traj_element_bytes(rows)
+    if size > MAX_ELEMENT_BYTES:
+        raise ValueError(
+            f"split {split!r}: traj of {rows:,} rows x {TRAJ_WIDTH} is {size:,} bytes uncompressed, over the "
+            f"{MAX_ELEMENT_BYTES:,} bytes a MAT v5 element can hold; MATLAB needs -v7.3 (HDF5) for it"
+        )
+
+
+def read_column(samples: pq.ParquetFile, name: str) -> Iterator[np.ndarray]:
+    """One column of samples.parquet as float32 chunks of up to :data:`BATCH_ROWS` rows."""
+    for batch in samples.iter_batches(batch_size=BATCH_ROWS, columns=[name]):
+        yield batch.column(0).to_numpy(zero_copy_only=False).astype("<f4", copy=False)
+
+
+def traj_chunks(samples: pq.ParquetFile) -> Iterator[np.ndarray]:
+    """The ``traj`` matrix in column-major order (MATLAB's), as consecutive float32 chunks."""
+    for name in SAMPLE_COLUMNS:
+        yield from read_column(samples, name)
+
+
+def write_compressed(fh: BinaryIO, chunks: Iterator[bytes | np.ndarray], what: str) -> int:
+    """Appends one miCOMPRESSED element holding the concatenated ``chunks`` (a whole miMATRIX element) at the
+    end of ``fh``; returns the uncompressed byte count."""
+    tag_pos = fh.tell()
+    # The compressed byte count is known only at the end: a placeholder now, patched below.
+    fh.write(_tag(MI_COMPRESSED, 0))
+    zipper = zlib.compressobj(ZLIB_LEVEL)
+    written = 0
+    for chunk in chunks:
+        fh.write(zipper.compress(chunk))
+        written += memoryview(chunk).nbytes
+    fh.write(zipper.flush())
+    end = fh.tell()
+    compressed = end - tag_pos - 8
+    if compressed > MAX_ELEMENT_BYTES:
+        raise ValueError(f"{what} compresses to {compressed:,} bytes, over the {MAX_ELEMENT_BYTES:,} bytes a MAT v5 "
+                         "element can hold")
+    fh.seek(tag_pos)
+    fh.write(_tag(MI_COMPRESSED, compressed))
+    fh.seek(end)
+    return written
+
+
+def write_traj(fh: BinaryIO, split: str, samples: pq.ParquetFile) -> None:
+    """Appends ``traj`` at the end of ``fh`` as one miCOMPRESSED element holding its miMATRIX element."""
+    rows = samples.metadata.num_rows
+    check_traj_size(split, rows)
+    head = _tag(MI_MATRIX, traj_element_bytes(rows)) + _traj_subelements(rows)
+    nbytes = _traj_data_bytes(rows)
+
+    def chunks() -> Iterator[bytes | np.ndarray]:
+        yield head
+        yield from traj_chunks(samples)
+        yield _padding(nbytes)
+
+    written = write_compressed(fh, chunks(), f"split {split!r}: traj of {rows:,} rows")
+    if written != len(head) + nbytes + len(_padding(nbytes)):
+        raise ValueError(f"split {split!r}: samples.parquet gave {written - len(head):,} bytes of traj for "
+                         f"{rows:,} rows")
+
+
+# -- files ----------------------------------------------------------------------------------------------------
+def encode_tracks(tracks: np.ndarray) -> tuple[bytes, bytes]:
+    """(file header, ``tracks`` as one miCOMPRESSED element): scipy encodes header and cell array uncompressed
+    (fast), and they are compressed here at :data:`ZLIB_LEVEL`."""
+    encoded = io.BytesIO()
+    scipy.io.savemat(encoded, {"tracks": tracks}, do_compression=False, oned_as="column")
+    view = encoded.getbuffer()
+    element = io.BytesIO()
+    write_compressed(element, iter([view[MAT_HEADER_BYTES:]]), "tracks")
+    header = bytes(view[:MAT_HEADER_BYTES])
+    del view
+    return header, element.getvalue()
+
+
+def _write_file(path: Path, header: bytes, samples: Path, split: str, tracks_element: Callable[[], bytes]) -> None:
+    """header, ``traj`` streamed from ``samples``, then ``tracks`` (the reference saves traj first), to a
+    temporary name in the same folder, then one rename: the final name never holds half a file."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as fh:
-            scipy.io.savemat(fh, {"traj": traj, "tracks": tracks}, do_compression=True, oned_as="column")
+            fh.write(header)
+            write_traj(fh, split, pq.ParquetFile(samples))
+            fh.write(tracks_element())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
 
-def _export_split(folder: Path, split: str, path: Path) -> str:
-    samples = pl.read_parquet(folder / split / "samples.parquet")
-    traj = traj_matrix(samples)
-    del samples
+def write_mat(path: Path, samples: Path, tracks: np.ndarray, split: str) -> None:
+    """One .mat file: ``traj`` streamed from ``samples`` (the split's samples.parquet) and the ``tracks`` cells."""
+    header, element = encode_tracks(tracks)
+    _write_file(path, header, samples, split, lambda: element)
+
+
+def _split_tracks(folder: Path, split: str) -> tuple[bytes, bytes, int]:
+    """(header, compressed tracks element, max vehicle id) of a split."""
     cells = tracks_cells(pl.read_parquet(folder / split / "tracks.parquet"),
                          pl.read_parquet(folder / split / "vehicles.parquet"))
-    write_mat(path, traj, cells)
-    return f"{path}: traj {traj.shape[0]:,} x {traj.shape[1]}, tracks {cells.shape[0]} x {cells.shape[1]}"
+    return *encode_tracks(cells), cells.shape[1]
 
 
 def export_mat_command(warehouse: Path, out: Path) -> list[Path]:
     """Writes the three .mat files of the published split version into ``out``; returns their paths.
 
-    The files are written two at a time: savemat's zlib compression releases the GIL, and it dominates."""
+    Two threads (zlib releases the GIL, and compression dominates): each split's tracks are compressed as a
+    job of their own, so that while one thread streams the large train traj, the other compresses the train
+    tracks and writes the val and test files."""
     from concurrent.futures import ThreadPoolExecutor
 
     folder = Warehouse(warehouse).current_splits()
@@ -74,8 +229,25 @@ def export_mat_command(warehouse: Path, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = {split: out / name for split, name in MAT_NAMES.items()}
     with ThreadPoolExecutor(max_workers=2) as pool:
-        # train first: it is the largest, so it overlaps with val and test
-        done = {split: pool.submit(_export_split, folder, split, paths[split]) for split in ("train", "val", "test")}
+        files = {}
+        for split in ("train", "val", "test"):  # FIFO: a file's tracks job always starts before the file job
+            tracks = pool.submit(_split_tracks, folder, split)
+            files[split] = pool.submit(_export_split, folder, split, paths[split], tracks)
         for split in ("train", "val", "test"):
-            print(done[split].result())
+            print(files[split].result())
     return [paths[s] for s in ("train", "val", "test")]
+
+
+def _export_split(folder: Path, split: str, path: Path, tracks: Future) -> str:
+    samples = folder / split / "samples.parquet"
+    _write_file(path, mat_header(), samples, split, lambda: tracks.result()[1])
+    rows = pq.read_metadata(samples).num_rows
+    width = tracks.result()[2]
+    return f"{path}: traj {rows:,} x {TRAJ_WIDTH}, tracks {DATASET_ROWS} x {width}"
+
+
+def mat_header() -> bytes:
+    """The 128-byte MAT v5 header (text with the creation time, version, byte order), as scipy writes it."""
+    encoded = io.BytesIO()
+    scipy.io.savemat(encoded, {})
+    return encoded.getvalue()[:MAT_HEADER_BYTES]

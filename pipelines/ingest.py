@@ -303,7 +303,7 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
         raise IngestError(f"{path}: no such file")
     data = path.read_bytes()
     sha = hashlib.sha256(data).hexdigest()
-    if not data.strip():
+    if not data or data.isspace():  # isspace stops at the first byte that is not blank
         raise IngestError(f"{name}: the file is empty ({len(data)} bytes); expected NGSIM trajectory rows")
     layout: Layout = detect_layout(name, data[:HEAD_BYTES])
     fhwa_dataset = None if layout.name == "datagov-csv" else dataset_for_name(name)
@@ -464,6 +464,9 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
 
     reports: list[StageReport] = []
     with closing(connect(db_path)) as con:
+        # raw rows are keyed by (source_file, line_number); letting DuckDB insert them in any order lets it
+        # load the files with all its threads
+        con.execute("set preserve_insertion_order = false")
         _ensure_tables(con)
         kept = con.execute("select source_file, dataset_ids from raw.ingest_log").fetchall()
         owners: dict[int, list[str]] = {}

@@ -13,11 +13,13 @@ typed row or at least one reject (file, line, column, value, reason); blank line
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
 import duckdb
+import numpy as np
 import polars as pl
 
 from schemas.raw import DATAGOV_HEADER, FHWA_HEADER, LAYOUTS, SOURCE_COLUMNS
@@ -158,23 +160,8 @@ def read_clean(data: bytes, path: Path, layout: Layout) -> pl.DataFrame | None:
     expected = n_lines - (1 if layout.has_header else 0)
     try:
         if layout.name == "fhwa-txt":
-            lines = read_lines(data, str(path))
-            if lines.height != n_lines or lines["line"].null_count():
-                return None  # a blank line
-            df = (
-                _fields(lines, layout)
-                .lazy()
-                .select(
-                    (pl.col("f").list.len() == len(layout.columns)).alias("field_count_ok"),
-                    *[
-                        pl.col("f").list.get(i, null_on_oob=True).cast(POLARS_TYPES[_target_type(c)], strict=False)
-                        .alias(c)
-                        for i, c in enumerate(layout.columns)
-                    ],
-                )
-                .collect()
-            )
-            if not df["field_count_ok"].all():
+            df = _read_blank_separated(data, layout)
+            if df is None:
                 return None
         else:
             # DuckDB's reader handles the combined CSV's BOM, CRLF and quoted thousands separators. Integers are
@@ -209,6 +196,55 @@ def read_clean(data: bytes, path: Path, layout: Layout) -> pl.DataFrame | None:
         df = df.with_columns(pl.col("location").str.strip_chars().str.to_lowercase())
     first = 2 if layout.has_header else 1
     return df.select(pl.int_range(first, first + df.height, dtype=pl.Int32).alias("line_number"), *layout.columns)
+
+
+WHITESPACE_CHUNK_BYTES = 16 << 20
+"""Bytes of whole lines normalised at a time: the masks stay small and the allocator reuses them."""
+_IS_BLANK = np.zeros(256, dtype=bool)
+_IS_BLANK[list(b" \t\r\v\f")] = True
+
+
+def _single_spaced(chunk: np.ndarray) -> np.ndarray | None:
+    """Whole lines of an FHWA .txt with every run of blanks between fields made one space and the blanks at
+    line starts and ends dropped (CR of CRLF included); None when a line is blank."""
+    newline = chunk == 10
+    blank = chunk == 32
+    if bool(((chunk < 32) & ~newline).any()):  # tabs, CR or other control bytes: the general table
+        blank = _IS_BLANK[chunk]
+    keep = ~blank
+    keep[:-1] |= blank[:-1] & ~(blank[1:] | newline[1:])  # the last blank before each field
+    out = chunk[keep]
+    leading = out == 32  # what is left of a line's leading blanks: one space right after the newline
+    leading[1:] &= out[:-1] == 10
+    out = out[~leading]
+    newline = out == 10
+    if out.size and (newline[0] or bool((newline[1:] & newline[:-1]).any())):
+        return None
+    return out
+
+
+def _read_blank_separated(data: bytes, layout: Layout) -> pl.DataFrame | None:
+    """The FHWA .txt typed by Polars' CSV reader once its blank runs are single spaces; None when some line is
+    blank or does not parse as the 18 typed fields (the caller then types it line by line for the rejects).
+    Chunks of whole lines are normalised on two threads (numpy releases the GIL)."""
+    schema = {c: POLARS_TYPES[_target_type(c)] for c in layout.columns}
+    bounds = [0]
+    while bounds[-1] < len(data):
+        end = data.find(b"\n", bounds[-1] + WHITESPACE_CHUNK_BYTES)
+        bounds.append(len(data) if end < 0 else end + 1)
+
+    def typed(start: int, end: int) -> pl.DataFrame | None:
+        text = _single_spaced(np.frombuffer(data, dtype=np.uint8, count=end - start, offset=start))
+        if text is None or not text.size:
+            return None
+        return pl.read_csv(text.tobytes(), has_header=False, separator=" ", quote_char=None, schema=schema,
+                           truncate_ragged_lines=False)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        parts = list(pool.map(typed, bounds[:-1], bounds[1:]))
+    if not parts or any(p is None for p in parts):
+        return None
+    return pl.concat(parts)
 
 
 def _fields(lines: pl.DataFrame, layout: Layout) -> pl.DataFrame:

@@ -16,11 +16,14 @@ from pathlib import Path
 
 import duckdb
 import polars as pl
+import pyarrow.parquet as pq
 
 from pipelines.config import EtlConfig
 from pipelines.report import StageReport
-from pipelines.stages.common import StageError, Timer, connect, require_table, validate
-from schemas.splits import SAMPLE_COLUMNS, TRACK_COLUMNS, SplitSample, SplitTrack, SplitVehicle
+from pipelines.stages.common import StageError, Timer, connect, read_in_order, require_table, validate
+from schemas.splits import (
+    SAMPLE_COLUMNS, TRACK_COLUMNS, VEHICLE_COLUMNS, SplitSamples, SplitTrack, SplitVehicle,
+)
 from schemas.warehouse import SPLITS, Warehouse
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,96 +46,134 @@ def data_version(con: duckdb.DuckDBPyConnection, config: EtlConfig) -> str:
     return h.hexdigest()[:16]
 
 
-def _sample_sql() -> str:
-    cols = ", ".join(f'"{c}"' for c in SAMPLE_COLUMNS)
-    return f"select {cols} from splits.samples where split = $split order by dataset_id, line_number"
+def _samples_of(con: duckdb.DuckDBPyConnection, dataset: int) -> pl.DataFrame:
+    """The samples of one dataset (the view splits.samples), in split and then raw-file order."""
+    return con.sql(f"select * from splits.samples where dataset_id = {int(dataset)}").pl().sort(
+        "split", "line_number")
 
 
-def _track_sql() -> str:
-    cols = ", ".join(f"s.{c}" for c in TRACK_COLUMNS)
-    return (
-        f"select {cols} from staging.trajectories as s join splits.vehicles as v using (dataset_id, vehicle_id) "
-        "where v.split = $split order by s.dataset_id, s.vehicle_id, s.frame_id, s.line_number"
+def _tracks_of(con: duckdb.DuckDBPyConnection, dataset: int, vehicles: pl.DataFrame) -> pl.DataFrame:
+    """The staged rows of one dataset with their vehicle's split, in (vehicle, frame) order."""
+    rows = read_in_order(con, "staging.trajectories", [*TRACK_COLUMNS, "line_number"],
+                         where=f"dataset_id = {int(dataset)}")
+    return rows.join(vehicles.select("vehicle_id", "split"), on="vehicle_id", how="left", maintain_order="left")
+
+
+
+
+class _SplitFile:
+    """One Parquet file of a split, written a dataset at a time (row groups in dataset order)."""
+
+    def __init__(self, path: Path, columns: dict[str, str]) -> None:
+        self.path, self.columns = path, list(columns)
+        empty = pl.DataFrame(schema={c: getattr(pl, t) for c, t in columns.items()})
+        # no dictionary pages: ids and coordinates rarely repeat within a page, and building the dictionaries
+        # doubled the write time for files no smaller
+        self.writer = pq.ParquetWriter(path, empty.to_arrow().schema, compression="zstd", use_dictionary=False)
+        self.rows = 0
+        self.by_dataset: dict[int, int] = {}
+
+    def append(self, frame: pl.DataFrame, dataset: int) -> None:
+        frame = frame.select(self.columns)
+        if frame.height:
+            self.writer.write_table(frame.to_arrow(), row_group_size=ROW_GROUP_ROWS)
+        self.rows += frame.height
+        self.by_dataset[dataset] = frame.height
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def _vehicle_offsets(tracks: pl.DataFrame) -> pl.DataFrame:
+    """vehicles.parquet of a split (:data:`schemas.splits.VEHICLE_COLUMNS`) from its tracks, in file order."""
+    per_vehicle = tracks.group_by("dataset_id", "vehicle_id", maintain_order=True).agg(
+        pl.len().cast(pl.Int32).alias("row_count"),
+        pl.col("frame_id").min().alias("first_frame"),
+        pl.col("frame_id").max().alias("last_frame"),
+        pl.col("frame_id").n_unique().alias("frames"),
+    )
+    return per_vehicle.select(
+        "dataset_id", "vehicle_id",
+        (pl.col("row_count").cast(pl.Int64).cum_sum() - pl.col("row_count")).alias("row_start"),
+        "row_count", "first_frame", "last_frame",
+        ((pl.col("frames") == pl.col("row_count"))
+         & (pl.col("last_frame") - pl.col("first_frame") + 1 == pl.col("row_count"))).alias("contiguous"),
     )
 
 
-VEHICLES_SQL = """
-with per_vehicle as (
-    select dataset_id, vehicle_id,
-           count(*)::INTEGER as row_count,
-           min(frame_id)::INTEGER as first_frame,
-           max(frame_id)::INTEGER as last_frame,
-           count(distinct frame_id) as frames
-    from read_parquet($tracks)
-    group by dataset_id, vehicle_id
-)
-select dataset_id, vehicle_id,
-       (sum(row_count) over (order by dataset_id, vehicle_id) - row_count)::BIGINT as row_start,
-       row_count, first_frame, last_frame,
-       (frames = row_count and last_frame - first_frame + 1 = row_count) as contiguous
-from per_vehicle
-order by dataset_id, vehicle_id
-"""
-
-
-def _copy(con: duckdb.DuckDBPyConnection, select_sql: str, path: Path, params: dict) -> None:
-    con.execute(f"copy ({select_sql}) to '{path}' (format parquet, compression zstd)", params)
+ROW_GROUP_ROWS = 1 << 20
 
 
 def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig) -> list[StageReport]:
     """Writes, validates and publishes ``splits/<data_version>/``; also leaves splits.tracks (a view) in the
-    DuckDB file for SQL inspection. Returns one report per split."""
+    DuckDB file for SQL inspection. Returns its report (samples, track rows and vehicles per split).
+
+    One dataset at a time: its samples and tracks are read, validated and appended to the three splits'
+    files, so the memory held is one dataset's rows and nothing is read back."""
     timer = Timer()
-    reports: list[StageReport] = []
     with connect(db_path) as con:
-        for table in ("splits.samples", "splits.vehicles", "staging.trajectories"):
+        for table in ("splits.samples", "splits.sample_rows", "splits.vehicles", "staging.trajectories"):
             require_table(con, table, "publish")
         version = data_version(con, config)
         staged = warehouse.build_dir / f"splits-{version}"
         if staged.exists():
             shutil.rmtree(staged)
         staged.mkdir(parents=True)
+        files: list[_SplitFile] = []
         try:
+            for split in SPLITS:
+                (staged / split).mkdir()
+            samples = {s: _SplitFile(staged / s / "samples.parquet", SAMPLE_COLUMNS) for s in SPLITS}
+            tracks = {s: _SplitFile(staged / s / "tracks.parquet", TRACK_COLUMNS) for s in SPLITS}
+            files = [*samples.values(), *tracks.values()]
+            offsets: dict[str, list[pl.DataFrame]] = {s: [] for s in SPLITS}
+            all_vehicles = con.sql("select dataset_id, vehicle_id, split from splits.vehicles").pl()
+            for dataset in sorted(all_vehicles["dataset_id"].unique().to_list()):
+                # every check of these schemas is per row, per vehicle or per dataset: a dataset at a time is
+                # the whole check, and the split files are row subsets of what was checked
+                in_dataset = _samples_of(con, dataset)
+                validate(SplitSamples, in_dataset, f"splits.samples (dataset {dataset})")
+                rows = _tracks_of(con, dataset, all_vehicles.filter(pl.col("dataset_id") == dataset))
+                validate(SplitTrack, rows.select(list(TRACK_COLUMNS)), f"tracks of dataset {dataset}")
+                for split in SPLITS:
+                    samples[split].append(in_dataset.filter(pl.col("split") == split), dataset)
+                    part = rows.filter(pl.col("split") == split)
+                    tracks[split].append(part, dataset)
+                    offsets[split].append(_vehicle_offsets(part))
+                del in_dataset, rows
+            for f in files:
+                f.close()
+            files = []
             manifest = {"data_version": version, "created_utc": datetime.now(timezone.utc).isoformat(),
                         "protocol": config.protocol, "splits": {}}
             vehicle_keys: dict[str, pl.DataFrame] = {}
+            notes: dict[str, int] = {}
             for split in SPLITS:
-                t = Timer()
                 folder = staged / split
-                folder.mkdir()
-                _copy(con, _sample_sql(), folder / "samples.parquet", {"split": split})
-                _copy(con, _track_sql(), folder / "tracks.parquet", {"split": split})
-                _copy(con, VEHICLES_SQL, folder / "vehicles.parquet", {"tracks": str(folder / "tracks.parquet")})
-                samples = pl.read_parquet(folder / "samples.parquet")
-                tracks = pl.read_parquet(folder / "tracks.parquet")
-                vehicles = pl.read_parquet(folder / "vehicles.parquet")
-                validate(SplitSample, samples, f"{folder}/samples.parquet")
-                validate(SplitTrack, tracks, f"{folder}/tracks.parquet")
+                vehicles = _vehicle_offsets_chain(offsets[split])
                 validate(SplitVehicle, vehicles, f"{folder}/vehicles.parquet")
-                orphans = samples.select("dataset_id", "vehicle_id").unique().join(
-                    vehicles, on=["dataset_id", "vehicle_id"], how="anti"
-                )
-                if orphans.height:
-                    raise StageError(f"{folder}/samples.parquet has vehicles missing from tracks: {orphans.head(5).rows()}")
+                vehicles.write_parquet(folder / "vehicles.parquet", compression="zstd")
+                _check_samples_have_tracks(con, folder)
                 vehicle_keys[split] = vehicles.select("dataset_id", "vehicle_id")
-                in_db = con.execute("select count(*) from splits.samples where split = ?", [split]).fetchall()[0][0]
-                by_ds = samples.group_by("dataset_id").len().sort("dataset_id")
+                in_db = con.execute("select count(*) from splits.sample_rows where split = ?", [split]).fetchall()[0][0]
+                if in_db != samples[split].rows:
+                    raise StageError(f"{folder}/samples.parquet has {samples[split].rows:,} rows, "
+                                     f"splits.sample_rows {in_db:,} for {split}")
                 max_id = vehicles.group_by("dataset_id").agg(pl.col("vehicle_id").max()).sort("dataset_id")
                 manifest["splits"][split] = {
-                    "samples": samples.height,
-                    "track_rows": tracks.height,
+                    "samples": samples[split].rows,
+                    "track_rows": tracks[split].rows,
                     "vehicles": vehicles.height,
-                    "samples_by_dataset": {str(d): int(n) for d, n in by_ds.rows()},
+                    "samples_by_dataset": {str(d): n for d, n in sorted(samples[split].by_dataset.items()) if n},
                     "max_vehicle_id": {str(d): int(n) for d, n in max_id.rows()},
                 }
-                reports.append(StageReport(
-                    f"publish {split}", f"splits/{version}/{split}", in_db, samples.height,
-                    {}, {"track rows": tracks.height, "vehicles": vehicles.height}, t.seconds,
-                ))
-                del samples, tracks, vehicles
+                notes.update({f"{split} samples": samples[split].rows, f"{split} track rows": tracks[split].rows,
+                              f"{split} vehicles": vehicles.height})
             _check_disjoint(vehicle_keys)
             (staged / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         except BaseException:
+            for f in files:
+                f.close()
             shutil.rmtree(staged, ignore_errors=True)
             raise
         con.execute(
@@ -141,8 +182,28 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig) -> l
             + ", s.line_number from staging.trajectories as s join splits.vehicles as v using (dataset_id, vehicle_id)"
         )
     warehouse.publish_splits(staged, version)
-    reports[-1].duration_s = timer.seconds - sum(r.duration_s for r in reports[:-1])
-    return reports
+    written = sum(f.rows for f in samples.values())
+    return [StageReport("publish splits", f"splits/{version}", written, written, {}, notes, timer.seconds)]
+
+
+def _vehicle_offsets_chain(parts: list[pl.DataFrame]) -> pl.DataFrame:
+    """The per-dataset offsets of a split joined into one table whose row_start counts from the file start."""
+    schema = {c: getattr(pl, t) for c, t in VEHICLE_COLUMNS.items()}
+    if not parts:
+        return pl.DataFrame(schema=schema)
+    frame = pl.concat(parts)
+    start = (pl.col("row_count").cast(pl.Int64).cum_sum() - pl.col("row_count")).alias("row_start")
+    return frame.with_columns(start).select(list(VEHICLE_COLUMNS)).cast(schema)
+
+
+def _check_samples_have_tracks(con: duckdb.DuckDBPyConnection, folder: Path) -> None:
+    orphans = con.execute(
+        "select distinct s.dataset_id, s.vehicle_id from read_parquet($samples) as s "
+        "anti join read_parquet($vehicles) as v using (dataset_id, vehicle_id) limit 5",
+        {"samples": str(folder / "samples.parquet"), "vehicles": str(folder / "vehicles.parquet")},
+    ).fetchall()
+    if orphans:
+        raise StageError(f"{folder}/samples.parquet has vehicles missing from tracks: {orphans}")
 
 
 def _check_disjoint(vehicle_keys: dict[str, pl.DataFrame]) -> None:

@@ -13,8 +13,8 @@ import numpy as np
 import pandera.polars as pa
 import polars as pl
 
-from schemas.splits import GRID_COLUMNS
-from schemas.staging import row_key_unique_expr
+from schemas.splits import GRID_COLUMNS, grid_ids_non_negative
+from schemas.staging import check_row_key_unique
 
 
 class ManeuverLabels(pa.DataFrameModel):
@@ -35,40 +35,41 @@ class ManeuverLabels(pa.DataFrameModel):
 
     @pa.dataframe_check(name="row_key_unique")
     def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        """(dataset_id, line_number) identifies a row; one Int64 key keeps the check cheap at 11 M rows."""
-        return data.lazyframe.select(row_key_unique_expr())
+        """(dataset_id, line_number) identifies a row."""
+        return check_row_key_unique(data.lazyframe)
 
 
 def grid_ids_present(frame: pl.DataFrame) -> bool:
     """True when every non-zero grid id of a row is a vehicle with a row in the same dataset and frame.
 
-    A bit-packed presence map over (dataset, frame, vehicle id) is probed only at the occupied cells, which
-    keeps the check affordable at full NGSIM scale (11 M rows x 39 ids); very sparse id ranges fall back to a
-    sorted-key lookup."""
+    Per dataset, a presence map over (frame, vehicle id) is probed at the occupied cells only, which keeps the
+    check affordable at full NGSIM scale (11 M rows x 39 ids); very sparse id ranges fall back to a sorted-key
+    lookup."""
     if frame.height == 0:
         return True
-    ds = frame["dataset_id"].to_numpy().astype(np.int64)
+    grid = frame.select(GRID_COLUMNS)
+    if grid.select(pl.min_horizontal(pl.all()).min()).item() < 0:
+        return False
+    ds = frame["dataset_id"].to_numpy()
+    bounds = np.flatnonzero(np.concatenate(([True], ds[1:] != ds[:-1], [True])))
+    if np.unique(ds[bounds[:-1]]).size != bounds.size - 1:  # datasets not in runs: sort first
+        frame = frame.sort("dataset_id")
+        return grid_ids_present(frame)
+    return all(_dataset_ids_present(frame.slice(a, b - a)) for a, b in zip(bounds[:-1], bounds[1:]))
+
+
+def _dataset_ids_present(frame: pl.DataFrame) -> bool:
     fr = frame["frame_id"].to_numpy().astype(np.int64)
     vid = frame["vehicle_id"].to_numpy().astype(np.int64)
     grid = [frame[c].to_numpy() for c in GRID_COLUMNS]
-    if min(int(g.min()) for g in grid) < 0:
-        return False
-    max_id = int(max(vid.max(), max(int(g.max()) for g in grid)))
-    f0, f1 = int(fr.min()), int(fr.max())
-    width = max_id + 1
-    slot = (ds * (f1 - f0 + 1) + (fr - f0)) * width
-    size = 7 * (f1 - f0 + 1) * width
-    if size <= 2_000_000_000:
-        bits = np.zeros(size, dtype=bool)
-        bits[slot + vid] = True
-        present = np.packbits(bits, bitorder="little")  # 1/8 of the memory: the probes stay in cache
-        del bits
-        for g in grid:
-            nz = np.flatnonzero(g)
-            probe = slot[nz] + g[nz]
-            if not bool(((present[probe >> 3] >> (probe & 7).astype(np.uint8)) & 1).all()):
-                return False
-        return True
+    width = int(max(vid.max(), max(int(g.max()) for g in grid))) + 1
+    f0 = int(fr.min())
+    slot = (fr - f0) * width
+    size = (int(fr.max()) - f0 + 1) * width
+    if size <= 500_000_000:
+        present = np.zeros(size, dtype=bool)
+        present[slot + vid] = True
+        return all(bool(present[slot[nz] + g[nz]].all()) for g in grid if (nz := np.flatnonzero(g)).size)
     keys = np.unique(slot + vid)
     for g in grid:
         nz = np.flatnonzero(g)
@@ -86,7 +87,7 @@ class NeighbourGrid(pa.DataFrameModel):
     vehicle_id: pl.Int32 = pa.Field(ge=1)
     frame_id: pl.Int32 = pa.Field(ge=0)
     line_number: pl.Int32 = pa.Field(ge=1)
-    grid: pl.Int32 = pa.Field(ge=0, regex=True, alias=r"^grid_\d\d$")
+    grid: pl.Int32 = pa.Field(regex=True, alias=r"^grid_\d\d$")
 
     class Config:
         strict = True
@@ -94,8 +95,12 @@ class NeighbourGrid(pa.DataFrameModel):
 
     @pa.dataframe_check(name="row_key_unique")
     def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        """(dataset_id, line_number) identifies a row; one Int64 key keeps the check cheap at 11 M rows."""
-        return data.lazyframe.select(row_key_unique_expr())
+        """(dataset_id, line_number) identifies a row."""
+        return check_row_key_unique(data.lazyframe)
+
+    @pa.dataframe_check(name="grid_ids_non_negative")
+    def non_negative_ids(cls, data: pa.PolarsData) -> pl.LazyFrame:
+        return grid_ids_non_negative(data.lazyframe)
 
     @pa.dataframe_check(name="39_grid_columns")
     def all_grid_columns(cls, data: pa.PolarsData) -> bool:

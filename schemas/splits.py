@@ -61,9 +61,15 @@ VEHICLE_COLUMNS: dict[str, str] = {
 import pandera.polars as pa  # noqa: E402
 import polars as pl  # noqa: E402
 
-from schemas.staging import row_key_unique_expr  # noqa: E402
+from schemas.staging import check_row_key_unique  # noqa: E402
 
 SPLIT_NAMES = ["train", "val", "test"]
+
+
+def grid_ids_non_negative(lf: pl.LazyFrame) -> pl.LazyFrame:
+    """Per row: every grid id is 0 (empty) or a vehicle id. One pass over the 39 columns, where per-column
+    checks would make 39."""
+    return lf.select(pl.min_horizontal(GRID_COLUMNS) >= 0)
 
 
 def _one_split_per_vehicle(lf: pl.LazyFrame) -> pl.LazyFrame:
@@ -130,11 +136,15 @@ class SplitSample(pa.DataFrameModel):
     lane_id: pl.Int8 = pa.Field(ge=1)
     lateral: pl.Int8 = pa.Field(isin=[1, 2, 3])
     longitudinal: pl.Int8 = pa.Field(isin=[1, 2])
-    grid: pl.Int32 = pa.Field(ge=0, regex=True, alias=r"^grid_\d\d$")
+    grid: pl.Int32 = pa.Field(regex=True, alias=r"^grid_\d\d$")
 
     class Config:
         strict = True
         coerce = False
+
+    @pa.dataframe_check(name="grid_ids_non_negative")
+    def non_negative_ids(cls, data: pa.PolarsData) -> pl.LazyFrame:
+        return grid_ids_non_negative(data.lazyframe)
 
     @pa.dataframe_check(name="47_reference_columns")
     def reference_columns(cls, data: pa.PolarsData) -> bool:
@@ -142,8 +152,8 @@ class SplitSample(pa.DataFrameModel):
 
 
 class SplitSamples(SplitSample):
-    """splits.samples (DuckDB): :class:`SplitSample` plus ``split`` and the row's first raw ``line_number``;
-    a vehicle belongs to exactly one split."""
+    """splits.samples (a DuckDB view over splits.sample_rows and the features): :class:`SplitSample` plus
+    ``split`` and the row's first raw ``line_number``; a vehicle belongs to exactly one split."""
 
     split: pl.String = pa.Field(isin=SPLIT_NAMES)
     line_number: pl.Int32 = pa.Field(ge=1)
@@ -154,13 +164,42 @@ class SplitSamples(SplitSample):
 
     @pa.dataframe_check(name="row_key_unique")
     def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        """(dataset_id, line_number) identifies a row; one Int64 key keeps the check cheap at 11 M rows."""
-        return data.lazyframe.select(row_key_unique_expr())
+        """(dataset_id, line_number) identifies a row."""
+        return check_row_key_unique(data.lazyframe)
 
     @pa.dataframe_check(name="47_reference_columns")
     def reference_columns(cls, data: pa.PolarsData) -> bool:
         names = data.lazyframe.collect_schema().names()
         return names == ["split", *SAMPLE_COLUMNS, "line_number"]
+
+    @pa.dataframe_check(name="vehicle_in_one_split")
+    def one_split(cls, data: pa.PolarsData) -> pl.LazyFrame:
+        return _one_split_per_vehicle(data.lazyframe)
+
+
+class SampleRows(pa.DataFrameModel):
+    """splits.sample_rows: one row per eligible (dataset, vehicle, frame row) of a split (spec 2.6), with the
+    first six reference columns and the row's first raw ``line_number``; a vehicle belongs to exactly one
+    split. The view splits.samples adds the labels and the grid (:class:`SplitSamples`)."""
+
+    split: pl.String = pa.Field(isin=SPLIT_NAMES)
+    dataset_id: pl.Int8 = pa.Field(isin=[1, 2, 3, 4, 5, 6])
+    vehicle_id: pl.Int32 = pa.Field(ge=1)
+    frame_id: pl.Int32 = pa.Field(ge=0)
+    local_x: pl.Float32 = pa.Field()
+    local_y: pl.Float32 = pa.Field()
+    lane_id: pl.Int8 = pa.Field(ge=1)
+    line_number: pl.Int32 = pa.Field(ge=1)
+
+    class Config:
+        strict = True
+        ordered = True
+        coerce = False
+
+    @pa.dataframe_check(name="row_key_unique")
+    def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
+        """(dataset_id, line_number) identifies a row."""
+        return check_row_key_unique(data.lazyframe)
 
     @pa.dataframe_check(name="vehicle_in_one_split")
     def one_split(cls, data: pa.PolarsData) -> pl.LazyFrame:

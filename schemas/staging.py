@@ -19,8 +19,19 @@ US101_MAX_LANE = 6
 
 def row_key_unique_expr() -> pl.Expr:
     """True for rows whose (dataset_id, line_number) occurs once."""
-    key = pl.col("dataset_id").cast(pl.Int64) * (1 << 32) + pl.col("line_number").cast(pl.Int64)
-    return key.is_duplicated().not_()
+    return _row_key().is_duplicated().not_()
+
+
+def _row_key() -> pl.Expr:
+    return pl.col("dataset_id").cast(pl.Int64) * (1 << 32) + pl.col("line_number").cast(pl.Int64)
+
+
+def check_row_key_unique(lf: pl.LazyFrame) -> bool | pl.LazyFrame:
+    """The (dataset_id, line_number) uniqueness check of a table: True when every key occurs once (a count of
+    distinct keys, cheap at 11 M rows), else the per-row result, so that the failure names the repeated rows."""
+    if lf.select(_row_key().n_unique() == pl.len()).collect().item():
+        return True
+    return lf.select(row_key_unique_expr())
 
 
 class StagedTrajectory(pa.DataFrameModel):
@@ -49,8 +60,8 @@ class StagedTrajectory(pa.DataFrameModel):
 
     @pa.dataframe_check(name="row_key_unique")
     def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        """(dataset_id, line_number) identifies a row; one Int64 key keeps the check cheap at 11 M rows."""
-        return data.lazyframe.select(row_key_unique_expr())
+        """(dataset_id, line_number) identifies a row."""
+        return check_row_key_unique(data.lazyframe)
 
     @pa.dataframe_check(name="positions_coherent")
     def positions_coherent(cls, data: pa.PolarsData) -> pl.LazyFrame:

@@ -7,22 +7,50 @@
 -- copies, so both "file order" and "the copy the reference visits last" stay known.
 
 with raw_rows as (
-    select * exclude (location, period, source_file)
+    select dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id, line_number
     from raw.trajectories
 ),
 
-distinct_rows as (
+frame_neighbours as (
+    -- a row whose vehicle has another row at the same frame; only such rows can be exact duplicates, and they
+    -- are rare, so every source column is compared on them alone
+    select
+        *,
+        coalesce(lag(frame_id) over vehicle_lines = frame_id, false)
+            or coalesce(lead(frame_id) over vehicle_lines = frame_id, false) as shares_frame
+    from raw_rows
+    window vehicle_lines as (partition by dataset_id, vehicle_id order by frame_id, line_number)
+),
+
+single_rows as (
+    select
+        dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id,
+        line_number,
+        line_number as last_line_number,
+        1 as copies
+    from frame_neighbours
+    where not shares_frame
+),
+
+collapsed_rows as (
     select
         dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id,
         min(line_number) as line_number,
         max(line_number) as last_line_number,
         count(*) as copies
-    from raw_rows
+    from raw.trajectories
+    semi join (select dataset_id, line_number from frame_neighbours where shares_frame) using (dataset_id, line_number)
     -- every source column: only rows equal in all of them are duplicates
     group by
         dataset_id, vehicle_id, frame_id, total_frames, global_time, local_x, local_y, global_x, global_y,
         v_length, v_width, v_class, v_vel, v_acc, lane_id, o_zone, d_zone, int_id, section_id, direction,
         movement, preceding, following, space_headway, time_headway
+),
+
+distinct_rows as (
+    select * from single_rows
+    union all
+    select * from collapsed_rows
 ),
 
 reference_columns as (

@@ -45,7 +45,8 @@ def _stages() -> list[Stage]:
               ("sql/splits_vehicles.sql", "pipelines/stages/split.py", "schemas/splits.py", *common),
               ("staging.trajectories",)),
         Stage("samples", samples.TABLE, samples.run,
-              ("sql/splits_samples.sql", "pipelines/stages/samples.py", "schemas/splits.py", *common),
+              ("sql/splits_sample_rows.sql", "sql/splits_samples.sql", "pipelines/stages/samples.py",
+               "schemas/splits.py", *common),
               ("staging.trajectories", "splits.vehicles", "features.maneuvers", "features.neighbour_grid")),
     ]
 

@@ -54,6 +54,37 @@ def require_table(con: duckdb.DuckDBPyConnection, table: str, stage: str) -> Non
         raise StageError(f"stage {stage!r} reads {table}, which does not exist in this warehouse; run the stages in order")
 
 
+STAGING_ORDER = ("dataset_id", "vehicle_id", "frame_id", "line_number")
+"""The order staging.trajectories is written in, and the order the feature stages work in."""
+
+
+def is_sorted_by(frame: pl.DataFrame, keys: tuple[str, ...]) -> bool:
+    """True when ``frame`` is in ascending lexicographic order of ``keys``."""
+    if frame.height < 2:
+        return True
+    before = pl.lit(False)
+    equal = pl.lit(True)
+    for k in keys:
+        prev = pl.col(k).shift(1)
+        before = before | (equal & (prev < pl.col(k)))
+        equal = equal & (prev == pl.col(k))
+    return bool(frame.select((before | equal).slice(1).all()).item())
+
+
+def read_in_order(con: duckdb.DuckDBPyConnection, table: str, columns: list[str],
+                  keys: tuple[str, ...] = STAGING_ORDER, where: str = "true") -> pl.DataFrame:
+    """``columns`` of ``table`` in ``keys`` order. Tables written with an ORDER BY come back in that order
+    (DuckDB keeps insertion order for plain scans), so the sort a SELECT ... ORDER BY would always pay is done
+    only when the check finds the rows out of order."""
+    missing = [k for k in keys if k not in columns]
+    if missing:
+        raise ValueError(f"read_in_order({table}): the order keys {missing} must be among the columns read")
+    frame = con.sql(f"select {', '.join(columns)} from {table} where {where}").pl()
+    if not is_sorted_by(frame, keys):
+        frame = frame.sort(list(keys))
+    return frame
+
+
 def validate(model, frame: pl.DataFrame, table: str) -> None:
     """Validates ``frame`` (the content of ``table``) against the Pandera ``model``; raises StageError naming
     the table, the failing checks and a few failing values."""
@@ -93,6 +124,18 @@ def build_validated_table(con: duckdb.DuckDBPyConnection, table: str, select_sql
         con.execute("rollback")
         raise
     return frame
+
+
+def replace_view(con: duckdb.DuckDBPyConnection, view: str, select_sql: str) -> None:
+    """``create or replace view``; a table of the same name (left by an older warehouse layout) is dropped."""
+    schema, name = view.split(".")
+    con.execute(f"create schema if not exists {schema}")
+    kind = con.execute(
+        "select table_type from information_schema.tables where table_schema = ? and table_name = ?", [schema, name]
+    ).fetchall()
+    if kind and kind[0][0] != "VIEW":
+        con.execute(f"drop table {view}")
+    con.execute(f"create or replace view {view} as {select_sql}")
 
 
 def replace_table_from_frame(con: duckdb.DuckDBPyConnection, table: str, frame: pl.DataFrame) -> None:

@@ -15,6 +15,7 @@ over (line << 32 | vehicle id).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ import polars as pl
 
 from pipelines.config import EtlConfig
 from pipelines.report import StageReport
-from pipelines.stages.common import Timer, connect, replace_table_from_frame, require_table, validate
+from pipelines.stages.common import Timer, connect, read_in_order, require_table, validate
 from schemas.features import NeighbourGrid
 from schemas.splits import GRID_COLUMNS
 
@@ -35,12 +36,11 @@ SEARCH_FT = 91.0
 
 
 def fill_grid(
-    flat: np.ndarray, total_rows: int, offset: int,
-    frame: np.ndarray, lane: np.ndarray, y: np.ndarray, vehicle: np.ndarray, order_key: np.ndarray,
+    grid: np.ndarray, frame: np.ndarray, lane: np.ndarray, y: np.ndarray, vehicle: np.ndarray, order_key: np.ndarray,
 ) -> None:
-    """Writes the grid of the rows ``offset .. offset + n`` (ONE dataset) into ``flat``, the column-major
-    (39 x total_rows) int32 grid of the whole table. ``order_key`` is each row's visit order (file order):
-    the larger one wins a shared cell."""
+    """Writes the grid of the n rows of ONE dataset into ``grid``, a zeroed row-major (n, 39) int32 array
+    (row-major: the cells of one row are written together, which keeps the scattered writes in cache).
+    ``order_key`` is each row's visit order (file order): the larger one wins a shared cell."""
     n = frame.size
     if n == 0:
         return
@@ -50,69 +50,127 @@ def fill_grid(
     order = np.lexsort((y, group))
     group_s, y_s = group[order], y[order]
     packed_s = (order_key[order].astype(np.int64) << 32) | vehicle[order].astype(np.int64)
-    row_of = order.astype(np.int64) + offset
+    row_of = order.astype(np.int64)
+    flat = grid.reshape(-1)
     # One monotone float64 key (group, y) for the searches; exactness comes from the float32 test below.
     y0 = float(y_s.min())
     span = float(y_s.max()) - y0 + 1000.0
     y_off = y_s.astype(np.float64) - y0
     composite = group_s * span + y_off
-    ego = np.arange(n, dtype=np.int64)
     for grid_lane, lane_step in ((0, -1), (1, 0), (2, 1)):
         centre = (group_s + lane_step) * span + y_off
         lo = np.searchsorted(composite, centre - SEARCH_FT, side="left")
         size = np.searchsorted(composite, centre + SEARCH_FT, side="right") - lo
-        total = int(size.sum())
-        if total == 0:
-            continue
-        # candidates in (ego, y) order: for one ego and lane the cells are non-decreasing
-        p_ego = np.repeat(ego, size)
-        other = np.arange(total, dtype=np.int64) + np.repeat(lo - (np.cumsum(size) - size), size)
-        dy = y_s[other] - y_s[p_ego]  # float32, as the reference
-        keep = np.abs(dy) < REACH_FT
-        if lane_step == 0:
-            keep &= dy != 0
-        dy, p_ego, other = dy[keep], p_ego[keep], other[keep]
-        if dy.size == 0:
-            continue
-        scaled = (dy + REACH_FT) / CELL_FT  # float32
-        cell = np.floor(scaled.astype(np.float64) + 0.5).astype(np.int64)  # exact half away from zero (> 0)
-        slot = p_ego * CELLS + cell
-        starts = np.flatnonzero(np.concatenate(([True], slot[1:] != slot[:-1])))
-        winner = np.maximum.reduceat(packed_s[other], starts)
-        column = grid_lane * CELLS + cell[starts]
-        flat[column * total_rows + row_of[p_ego[starts]]] = (winner & 0xFFFFFFFF).astype(np.int32)
+        del centre
+        for first in range(0, n, EGO_BLOCK):
+            last = min(n, first + EGO_BLOCK)
+            _fill_block(flat, grid_lane, lane_step, first, lo[first:last], size[first:last], y_s, packed_s, row_of)
+
+
+EGO_BLOCK = 1 << 16
+"""Rows whose candidates are paired at once: the temporaries stay a few MB, in cache, and are reused by the
+allocator instead of being mapped fresh from the kernel for every lane of every dataset."""
+
+
+def _fill_block(flat, grid_lane, lane_step, first, lo, size, y_s, packed_s, row_of) -> None:
+    """The cells of lane ``grid_lane`` for the sorted rows ``first .. first + len(lo)``: ``lo`` and ``size``
+    delimit each row's candidates (sorted positions within the search half-width)."""
+    total = int(size.sum())
+    if total == 0:
+        return
+    # candidates in (ego, y) order: for one ego and lane the cells are non-decreasing
+    p_ego = np.repeat(np.arange(first, first + lo.size, dtype=np.int64), size)
+    other = np.arange(total, dtype=np.int64) + np.repeat(lo - (np.cumsum(size) - size), size)
+    dy = y_s[other] - y_s[p_ego]  # float32, as the reference
+    keep = np.abs(dy) < REACH_FT
+    if lane_step == 0:
+        keep &= dy != 0
+    dy, p_ego, other = dy[keep], p_ego[keep], other[keep]
+    if dy.size == 0:
+        return
+    scaled = (dy + REACH_FT) / CELL_FT  # float32
+    cell = np.floor(scaled.astype(np.float64) + 0.5).astype(np.int64)  # exact half away from zero (> 0)
+    slot = p_ego * CELLS + cell
+    starts = np.flatnonzero(np.concatenate(([True], slot[1:] != slot[:-1])))
+    winner = np.maximum.reduceat(packed_s[other], starts)
+    column = grid_lane * CELLS + cell[starts]
+    flat[row_of[p_ego[starts]] * (3 * CELLS) + column] = (winner & 0xFFFFFFFF).astype(np.int32)
 
 
 def neighbour_grid(frame, lane, y, vehicle, order_key) -> np.ndarray:
-    """The (n, 39) int32 grid of the rows of ONE dataset (column-major)."""
-    flat = np.zeros(3 * CELLS * frame.size, dtype=np.int32)
-    fill_grid(flat, frame.size, 0, frame, lane, y, vehicle, order_key)
-    return flat.reshape(3 * CELLS, frame.size).T
+    """The (n, 39) int32 grid of the rows of ONE dataset."""
+    grid = np.zeros((frame.size, 3 * CELLS), dtype=np.int32)
+    fill_grid(grid, frame, lane, y, vehicle, order_key)
+    return grid
 
 
 def run(db_path: Path, config: EtlConfig) -> StageReport:
+    """One dataset at a time (datasets never share a frame): its grid is computed, validated and appended to
+    the table, all in one transaction, so the memory held is two datasets' grids, not the whole table's.
+    A worker thread computes the next dataset's grid (numpy releases the GIL) while this one validates and
+    writes the last."""
     timer = Timer()
+    filled = 0
     with connect(db_path) as con:
         require_table(con, "staging.trajectories", "neighbour grid")
-        staged = con.sql(
-            "select dataset_id, vehicle_id, frame_id, line_number, last_line_number, lane_id, local_y "
-            "from staging.trajectories order by dataset_id, vehicle_id, frame_id, line_number"
-        ).pl()
+        staged = read_in_order(con, "staging.trajectories", [
+            "dataset_id", "vehicle_id", "frame_id", "line_number", "last_line_number", "lane_id", "local_y"])
         n = staged.height
-        cols = {c: staged[c].to_numpy() for c in ("dataset_id", "frame_id", "lane_id", "local_y", "vehicle_id",
-                                                  "last_line_number")}
-        ds = cols["dataset_id"]
-        flat = np.zeros(3 * CELLS * n, dtype=np.int32)
-        bounds = np.flatnonzero(np.concatenate(([True], ds[1:] != ds[:-1], [True])))
-        for a, b in zip(bounds[:-1], bounds[1:]):  # one dataset at a time (datasets never share a frame)
-            fill_grid(flat, n, int(a), cols["frame_id"][a:b], cols["lane_id"][a:b], cols["local_y"][a:b],
-                      cols["vehicle_id"][a:b], cols["last_line_number"][a:b])
-        columns = flat.reshape(3 * CELLS, n)
-        out = staged.select("dataset_id", "vehicle_id", "frame_id", "line_number").with_columns(
-            [pl.Series(name, columns[j]) for j, name in enumerate(GRID_COLUMNS)]
+        ds = staged["dataset_id"].to_numpy()
+        bounds = np.flatnonzero(np.concatenate(([True], ds[1:] != ds[:-1], [True]))) if n else np.zeros(1, int)
+        parts = [staged.slice(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:])]
+        largest = max((p.height for p in parts), default=0)
+        slots = [_Slot(largest), _Slot(largest)]  # double buffering: one computed, one written
+        con.execute("begin transaction")
+        try:
+            con.execute(f"create schema if not exists {TABLE.split('.')[0]}")
+            con.execute(f"drop table if exists {TABLE}")
+            con.register("grid_part", _empty_grid())
+            con.execute(f"create table {TABLE} as select * from grid_part")
+            con.unregister("grid_part")
+            with ThreadPoolExecutor(max_workers=1) as worker:
+                pending = worker.submit(slots[0].compute, parts[0]) if parts else None
+                for i in range(len(parts)):
+                    out = pending.result()
+                    if i + 1 < len(parts):
+                        pending = worker.submit(slots[(i + 1) % 2].compute, parts[i + 1])
+                    validate(NeighbourGrid, out, f"{TABLE} (dataset {int(parts[i]['dataset_id'][0])})")
+                    filled += slots[i % 2].filled
+                    con.register("grid_part", out)
+                    con.execute(f"insert into {TABLE} select * from grid_part")
+                    con.unregister("grid_part")
+                    del out
+            con.execute("commit")
+        except BaseException:
+            con.execute("rollback")
+            raise
+    return StageReport("neighbour grid", TABLE, n, n, {}, {"occupied grid cells": filled}, timer.seconds)
+
+
+class _Slot:
+    """Reused memory for one dataset's grid: row-major while it is filled (a row's cells are written
+    together), then column by column for the table."""
+
+    def __init__(self, rows: int) -> None:
+        self.rows_buffer = np.zeros(3 * CELLS * rows, dtype=np.int32)
+        self.columns_buffer = np.empty(3 * CELLS * rows, dtype=np.int32)
+        self.filled = 0
+
+    def compute(self, part: pl.DataFrame) -> pl.DataFrame:
+        """The features.neighbour_grid rows of one dataset's staged rows."""
+        rows = part.height
+        grid = self.rows_buffer[: 3 * CELLS * rows].reshape(rows, 3 * CELLS)
+        grid.fill(0)
+        fill_grid(grid, *(part[c].to_numpy() for c in ("frame_id", "lane_id", "local_y", "vehicle_id",
+                                                         "last_line_number")))
+        self.filled = int(np.count_nonzero(grid))
+        by_column = self.columns_buffer[: 3 * CELLS * rows].reshape(3 * CELLS, rows)
+        np.copyto(by_column, grid.T)
+        return part.select("dataset_id", "vehicle_id", "frame_id", "line_number").with_columns(
+            [pl.Series(name, by_column[j]) for j, name in enumerate(GRID_COLUMNS)]
         )
-        del columns, flat
-        validate(NeighbourGrid, out, TABLE)
-        replace_table_from_frame(con, TABLE, out)
-        filled = int(sum((out[c] != 0).sum() for c in GRID_COLUMNS))
-    return StageReport("neighbour grid", TABLE, n, out.height, {}, {"occupied grid cells": filled}, timer.seconds)
+
+
+def _empty_grid() -> pl.DataFrame:
+    schema = {"dataset_id": pl.Int8, "vehicle_id": pl.Int32, "frame_id": pl.Int32, "line_number": pl.Int32}
+    return pl.DataFrame(schema={**schema, **dict.fromkeys(GRID_COLUMNS, pl.Int32)})

@@ -19,7 +19,7 @@ import polars as pl
 
 from pipelines.config import EtlConfig
 from pipelines.report import StageReport
-from pipelines.stages.common import Timer, connect, replace_table_from_frame, require_table, validate
+from pipelines.stages.common import Timer, connect, read_in_order, replace_table_from_frame, require_table, validate
 from schemas.features import ManeuverLabels
 
 TABLE = "features.maneuvers"
@@ -66,10 +66,8 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
     timer = Timer()
     with connect(db_path) as con:
         require_table(con, "staging.trajectories", "maneuvers")
-        staged = con.sql(
-            "select dataset_id, vehicle_id, frame_id, line_number, row_pos, vehicle_rows, lane_id, local_y "
-            "from staging.trajectories order by dataset_id, vehicle_id, frame_id, line_number"
-        ).pl()
+        staged = read_in_order(con, "staging.trajectories", [
+            "dataset_id", "vehicle_id", "frame_id", "line_number", "row_pos", "vehicle_rows", "lane_id", "local_y"])
         lateral, longitudinal = label(
             staged["row_pos"].to_numpy(),
             staged["vehicle_rows"].to_numpy(),

@@ -1,4 +1,5 @@
-"""Stage 5, splits.samples: the eligible rows of every split with the 47 reference columns (sql/splits_samples.sql)."""
+"""Stage 5, splits.sample_rows: the eligible rows of every split (sql/splits_sample_rows.sql), and the view
+splits.samples that gives them the 47 reference columns (sql/splits_samples.sql)."""
 
 from __future__ import annotations
 
@@ -6,11 +7,14 @@ from pathlib import Path
 
 from pipelines.config import EtlConfig
 from pipelines.report import StageReport
-from pipelines.stages.common import Timer, build_validated_table, connect, count, require_table, sql_text
+from pipelines.stages.common import (
+    Timer, build_validated_table, connect, count, replace_view, require_table, sql_text,
+)
 from pipelines.stages.protocols import protocol_of
-from schemas.splits import SplitSamples
+from schemas.splits import SampleRows
 
-TABLE = "splits.samples"
+TABLE = "splits.sample_rows"
+VIEW = "splits.samples"
 
 
 def run(db_path: Path, config: EtlConfig) -> StageReport:
@@ -19,8 +23,9 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
     with connect(db_path) as con:
         for table in ("staging.trajectories", "splits.vehicles", "features.maneuvers", "features.neighbour_grid"):
             require_table(con, table, "samples")
-        frame = build_validated_table(con, TABLE, sql_text("splits_samples"), SplitSamples,
+        frame = build_validated_table(con, TABLE, sql_text("splits_sample_rows"), SampleRows,
                                       {"min_future_frames": protocol.min_future_frames})
+        replace_view(con, VIEW, sql_text("splits_samples"))
         rows_in = count(con, "staging.trajectories")
         per = con.execute(
             f"select split, dataset_id, count(*) from {TABLE} group by all order by all"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import polars as pl
+
 from pipelines.config import EtlConfig
 from pipelines.report import StageReport
 from pipelines.stages.common import (
@@ -24,16 +26,18 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
         _check_one_file_per_dataset(con)
         rows_in = count(con, "raw.trajectories")
         frame = build_validated_table(con, TABLE, sql_text(SQL), StagedTrajectory)
-        rows_out = frame.height
-        del frame
-        short_vehicles, short_rows = con.execute(
-            f"select count(*), coalesce(sum(vehicle_rows), 0) from {TABLE} where row_pos = 0 and vehicle_rows < ?",
-            [MIN_TRACK_ROWS],
-        ).fetchall()[0]
-        capped = con.execute(f"select count(*) from {TABLE} where lane_id <> raw_lane_id").fetchall()[0][0]
-        dup_frames = con.execute(
-            f"select count(*) from (select 1 from {TABLE} group by dataset_id, vehicle_id, frame_id having count(*) > 1)"
-        ).fetchall()[0][0]
+    rows_out = frame.height
+    short = frame.filter((pl.col("row_pos") == 0) & (pl.col("vehicle_rows") < MIN_TRACK_ROWS))
+    short_vehicles, short_rows = short.height, int(short["vehicle_rows"].sum())
+    capped = int((frame["lane_id"] != frame["raw_lane_id"]).sum())
+    # the table is in (dataset, vehicle, frame) order: a key on several rows is a run of equal keys
+    same_key = (
+        (pl.col("row_pos") > 0) & (pl.col("frame_id") == pl.col("frame_id").shift(1))
+    )
+    dup_frames = int(
+        frame.select((same_key & ~same_key.shift(1, fill_value=False)).sum()).item()
+    )
+    del frame
     return StageReport(
         stage="staging",
         table=TABLE,

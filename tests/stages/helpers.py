@@ -32,7 +32,7 @@ def stage_rows(db_path: Path) -> pl.DataFrame:
             join features.maneuvers m on m.dataset_id = s.dataset_id and m.line_number = s.line_number
             join features.neighbour_grid g on g.dataset_id = s.dataset_id and g.line_number = s.line_number
             join splits.vehicles v on v.dataset_id = s.dataset_id and v.vehicle_id = s.vehicle_id
-            left join splits.samples p on p.dataset_id = s.dataset_id and p.line_number = s.line_number
+            left join splits.sample_rows p on p.dataset_id = s.dataset_id and p.line_number = s.line_number
             order by s.dataset_id, s.line_number
             """
         ).pl()
