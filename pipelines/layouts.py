@@ -211,6 +211,7 @@ def _single_spaced(chunk: np.ndarray) -> np.ndarray | None:
     blank = chunk == 32
     if bool(((chunk < 32) & ~newline).any()):  # tabs, CR or other control bytes: the general table
         blank = _IS_BLANK[chunk]
+        chunk = np.where(blank, np.uint8(32), chunk)  # the one blank kept between fields is a space
     keep = ~blank
     keep[:-1] |= blank[:-1] & ~(blank[1:] | newline[1:])  # the last blank before each field
     out = chunk[keep]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+from concurrent.futures import Future, ThreadPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -62,26 +63,36 @@ def _tracks_of(con: duckdb.DuckDBPyConnection, dataset: int, vehicles: pl.DataFr
 
 
 class _SplitFile:
-    """One Parquet file of a split, written a dataset at a time (row groups in dataset order)."""
+    """One Parquet file of a split, written a dataset at a time (row groups in dataset order). The writes run
+    on ``writer``, one thread shared by all files (pyarrow releases the GIL while it encodes), so the next
+    dataset is read while the last one is written."""
 
-    def __init__(self, path: Path, columns: dict[str, str]) -> None:
-        self.path, self.columns = path, list(columns)
+    def __init__(self, path: Path, columns: dict[str, str], writer: ThreadPoolExecutor) -> None:
+        self.path, self.columns, self.thread = path, list(columns), writer
         empty = pl.DataFrame(schema={c: getattr(pl, t) for c, t in columns.items()})
         # no dictionary pages: ids and coordinates rarely repeat within a page, and building the dictionaries
         # doubled the write time for files no smaller
         self.writer = pq.ParquetWriter(path, empty.to_arrow().schema, compression="zstd", use_dictionary=False)
         self.rows = 0
         self.by_dataset: dict[int, int] = {}
+        self.pending: list[Future] = []
 
     def append(self, frame: pl.DataFrame, dataset: int) -> None:
         frame = frame.select(self.columns)
         if frame.height:
-            self.writer.write_table(frame.to_arrow(), row_group_size=ROW_GROUP_ROWS)
+            self.pending.append(self.thread.submit(self.writer.write_table, frame.to_arrow(),
+                                                   row_group_size=ROW_GROUP_ROWS))
         self.rows += frame.height
         self.by_dataset[dataset] = frame.height
 
     def close(self) -> None:
-        self.writer.close()
+        """Waits for the file's writes (raising the first error) and closes it."""
+        try:
+            for done in self.pending:
+                done.result()
+        finally:
+            self.pending = []
+            self.writer.close()
 
 
 def _vehicle_offsets(tracks: pl.DataFrame) -> pl.DataFrame:
@@ -120,11 +131,12 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig) -> l
             shutil.rmtree(staged)
         staged.mkdir(parents=True)
         files: list[_SplitFile] = []
+        writer = ThreadPoolExecutor(max_workers=1)
         try:
             for split in SPLITS:
                 (staged / split).mkdir()
-            samples = {s: _SplitFile(staged / s / "samples.parquet", SAMPLE_COLUMNS) for s in SPLITS}
-            tracks = {s: _SplitFile(staged / s / "tracks.parquet", TRACK_COLUMNS) for s in SPLITS}
+            samples = {s: _SplitFile(staged / s / "samples.parquet", SAMPLE_COLUMNS, writer) for s in SPLITS}
+            tracks = {s: _SplitFile(staged / s / "tracks.parquet", TRACK_COLUMNS, writer) for s in SPLITS}
             files = [*samples.values(), *tracks.values()]
             offsets: dict[str, list[pl.DataFrame]] = {s: [] for s in SPLITS}
             all_vehicles = con.sql("select dataset_id, vehicle_id, split from splits.vehicles").pl()
@@ -173,9 +185,14 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig) -> l
             (staged / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         except BaseException:
             for f in files:
-                f.close()
+                try:
+                    f.close()
+                except Exception:  # noqa: BLE001 - the first error is the one raised
+                    pass
             shutil.rmtree(staged, ignore_errors=True)
             raise
+        finally:
+            writer.shutdown(wait=True)
         con.execute(
             "create or replace view splits.tracks as select v.split, "
             + ", ".join(f"s.{c}" for c in TRACK_COLUMNS)
