@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -45,7 +43,9 @@ else:
 con.execute(f"copy ({{select}}) to '{{out}}' (format parquet, compression zstd)",
             {{"files": files, **({{"cols": cols}} if fmt != "fhwa-txt" else {{}})}})
 rows = con.execute(f"select count(*) from read_parquet('{{out}}')").fetchall()[0][0]
-print(json.dumps({{"seconds": time.perf_counter() - t0, "rows": rows}}))
+import resource
+print(json.dumps({{"seconds": time.perf_counter() - t0, "rows": rows,
+                  "rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
 """
 
 ETL_SCRIPT = r"""
@@ -59,22 +59,22 @@ reports = run_etl(Path({raw!r}), Path({wh!r}))
 t1 = time.perf_counter()
 export_mat_command(Path({wh!r}), Path({wh!r}) / "mat")
 t2 = time.perf_counter()
-print(json.dumps({{"etl_s": t1 - t0, "export_s": t2 - t1,
+import resource
+print(json.dumps({{"etl_s": t1 - t0, "export_s": t2 - t1, "rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   "reports": [(r.stage, r.rows_out, round(r.duration_s, 2)) for r in reports]}}))
 """
 
 
 def child(code: str) -> tuple[dict, float, float]:
-    """Runs ``code`` in a fresh interpreter; returns its last JSON line, wall seconds and peak RSS (GB)."""
+    """Runs ``code`` in a fresh interpreter; returns its last JSON line, wall seconds and its own peak RSS (GB,
+    ``ru_maxrss`` of the child itself, which reports it)."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    out, err = proc.communicate()
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    _, status, usage = os.wait4(proc.pid, 0) if proc.returncode is None else (0, 0, None)
     if proc.returncode != 0:
-        sys.exit(f"child failed ({proc.returncode}):\n{err[-4000:]}")
-    rss_gb = (usage.ru_maxrss if usage else resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024**2
-    return json.loads(out.strip().splitlines()[-1]), wall, rss_gb
+        sys.exit(f"child failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    return out, wall, out["rss_kb"] / 1024**2
 
 
 def main() -> None:

@@ -224,6 +224,9 @@ def export_mat_command(warehouse: Path, out: Path) -> list[Path]:
     tracks and writes the val and test files."""
     from concurrent.futures import ThreadPoolExecutor
 
+    from pipelines.memory import tune_process_memory
+
+    tune_process_memory()
     folder = Warehouse(warehouse).current_splits()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -90,12 +90,16 @@ def quiet_expected_tracebacks() -> None:
 
 
 def exit_with_flow_process() -> None:
-    """Pool-worker initializer: a worker whose flow process died (kill -9) exits instead of lingering."""
+    """Pool-worker initializer: a worker whose flow process died (kill -9) exits instead of lingering; its
+    memory is tuned like the flow process's (pipelines.memory)."""
     import os
     import threading
     import time
 
+    from pipelines.memory import tune_process_memory
+
     quiet_expected_tracebacks()
+    tune_process_memory()  # the workers parse the raw files: large numpy temporaries
     parent = os.getppid()
 
     def watch() -> None:

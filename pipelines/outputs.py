@@ -62,6 +62,26 @@ def _tracks_of(con: duckdb.DuckDBPyConnection, dataset: int, vehicles: pl.DataFr
 
 
 
+READERS = 2
+"""Datasets read and validated at once, each on a thread with its own DuckDB cursor."""
+
+
+def _read_dataset(con: duckdb.DuckDBPyConnection, dataset: int,
+                  vehicles: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """(samples, tracks) of one dataset, validated. Every check of these schemas is per row, per vehicle or
+    per dataset: a dataset at a time is the whole check, and the split files are row subsets of what was
+    checked."""
+    cursor = con.cursor()
+    try:
+        in_dataset = _samples_of(cursor, dataset)
+        validate(SplitSamples, in_dataset, f"splits.samples (dataset {dataset})")
+        rows = _tracks_of(cursor, dataset, vehicles.filter(pl.col("dataset_id") == dataset))
+        validate(SplitTrack, rows.select(list(TRACK_COLUMNS)), f"tracks of dataset {dataset}")
+    finally:
+        cursor.close()
+    return in_dataset, rows
+
+
 class _SplitFile:
     """One Parquet file of a split, written a dataset at a time (row groups in dataset order). The writes run
     on ``writer``, one thread shared by all files (pyarrow releases the GIL while it encodes), so the next
@@ -140,19 +160,20 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig) -> l
             files = [*samples.values(), *tracks.values()]
             offsets: dict[str, list[pl.DataFrame]] = {s: [] for s in SPLITS}
             all_vehicles = con.sql("select dataset_id, vehicle_id, split from splits.vehicles").pl()
-            for dataset in sorted(all_vehicles["dataset_id"].unique().to_list()):
-                # every check of these schemas is per row, per vehicle or per dataset: a dataset at a time is
-                # the whole check, and the split files are row subsets of what was checked
-                in_dataset = _samples_of(con, dataset)
-                validate(SplitSamples, in_dataset, f"splits.samples (dataset {dataset})")
-                rows = _tracks_of(con, dataset, all_vehicles.filter(pl.col("dataset_id") == dataset))
-                validate(SplitTrack, rows.select(list(TRACK_COLUMNS)), f"tracks of dataset {dataset}")
-                for split in SPLITS:
-                    samples[split].append(in_dataset.filter(pl.col("split") == split), dataset)
-                    part = rows.filter(pl.col("split") == split)
-                    tracks[split].append(part, dataset)
-                    offsets[split].append(_vehicle_offsets(part))
-                del in_dataset, rows
+            datasets = sorted(all_vehicles["dataset_id"].unique().to_list())
+            with ThreadPoolExecutor(max_workers=READERS) as readers:
+                ahead = {i: readers.submit(_read_dataset, con, d, all_vehicles)
+                         for i, d in enumerate(datasets[:READERS])}
+                for i, dataset in enumerate(datasets):
+                    in_dataset, rows = ahead.pop(i).result()
+                    if i + READERS < len(datasets):
+                        ahead[i + READERS] = readers.submit(_read_dataset, con, datasets[i + READERS], all_vehicles)
+                    for split in SPLITS:
+                        samples[split].append(in_dataset.filter(pl.col("split") == split), dataset)
+                        part = rows.filter(pl.col("split") == split)
+                        tracks[split].append(part, dataset)
+                        offsets[split].append(_vehicle_offsets(part))
+                    del in_dataset, rows
             for f in files:
                 f.close()
             files = []

@@ -104,11 +104,14 @@ def neighbour_grid(frame, lane, y, vehicle, order_key) -> np.ndarray:
     return grid
 
 
+WORKERS = 2
+"""Datasets whose grids are computed and validated at once, on threads (numpy and Polars release the GIL),
+while the caller appends finished ones to the table."""
+
+
 def run(db_path: Path, config: EtlConfig) -> StageReport:
     """One dataset at a time (datasets never share a frame): its grid is computed, validated and appended to
-    the table, all in one transaction, so the memory held is two datasets' grids, not the whole table's.
-    A worker thread computes the next dataset's grid (numpy releases the GIL) while this one validates and
-    writes the last."""
+    the table, all in one transaction, so the memory held is a few datasets' grids, not the whole table's."""
     timer = Timer()
     filled = 0
     with connect(db_path) as con:
@@ -120,7 +123,8 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
         bounds = np.flatnonzero(np.concatenate(([True], ds[1:] != ds[:-1], [True]))) if n else np.zeros(1, int)
         parts = [staged.slice(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:])]
         largest = max((p.height for p in parts), default=0)
-        slots = [_Slot(largest), _Slot(largest)]  # double buffering: one computed, one written
+        # WORKERS grids being computed and one being appended; dataset i uses slot i % len(slots)
+        slots = [_Slot(largest) for _ in range(min(len(parts), WORKERS + 1))]
         con.execute("begin transaction")
         try:
             con.execute(f"create schema if not exists {TABLE.split('.')[0]}")
@@ -128,18 +132,19 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
             con.register("grid_part", _empty_grid())
             con.execute(f"create table {TABLE} as select * from grid_part")
             con.unregister("grid_part")
-            with ThreadPoolExecutor(max_workers=1) as worker:
-                pending = worker.submit(slots[0].compute, parts[0]) if parts else None
+            with ThreadPoolExecutor(max_workers=WORKERS) as workers:
+                pending = {i: workers.submit(slots[i % len(slots)].compute, parts[i])
+                           for i in range(min(WORKERS, len(parts)))}
                 for i in range(len(parts)):
-                    out = pending.result()
-                    if i + 1 < len(parts):
-                        pending = worker.submit(slots[(i + 1) % 2].compute, parts[i + 1])
-                    validate(NeighbourGrid, out, f"{TABLE} (dataset {int(parts[i]['dataset_id'][0])})")
-                    filled += slots[i % 2].filled
+                    out, cells = pending.pop(i).result()
+                    filled += cells
                     con.register("grid_part", out)
                     con.execute(f"insert into {TABLE} select * from grid_part")
                     con.unregister("grid_part")
                     del out
+                    if i + WORKERS < len(parts):  # its slot is that of the dataset appended before this one
+                        j = i + WORKERS
+                        pending[j] = workers.submit(slots[j % len(slots)].compute, parts[j])
             con.execute("commit")
         except BaseException:
             con.execute("rollback")
@@ -154,21 +159,21 @@ class _Slot:
     def __init__(self, rows: int) -> None:
         self.rows_buffer = np.zeros(3 * CELLS * rows, dtype=np.int32)
         self.columns_buffer = np.empty(3 * CELLS * rows, dtype=np.int32)
-        self.filled = 0
 
-    def compute(self, part: pl.DataFrame) -> pl.DataFrame:
-        """The features.neighbour_grid rows of one dataset's staged rows."""
+    def compute(self, part: pl.DataFrame) -> tuple[pl.DataFrame, int]:
+        """The validated features.neighbour_grid rows of one dataset's staged rows, and its occupied cells."""
         rows = part.height
         grid = self.rows_buffer[: 3 * CELLS * rows].reshape(rows, 3 * CELLS)
         grid.fill(0)
         fill_grid(grid, *(part[c].to_numpy() for c in ("frame_id", "lane_id", "local_y", "vehicle_id",
                                                          "last_line_number")))
-        self.filled = int(np.count_nonzero(grid))
         by_column = self.columns_buffer[: 3 * CELLS * rows].reshape(3 * CELLS, rows)
         np.copyto(by_column, grid.T)
-        return part.select("dataset_id", "vehicle_id", "frame_id", "line_number").with_columns(
+        out = part.select("dataset_id", "vehicle_id", "frame_id", "line_number").with_columns(
             [pl.Series(name, by_column[j]) for j, name in enumerate(GRID_COLUMNS)]
         )
+        validate(NeighbourGrid, out, f"{TABLE} (dataset {int(part['dataset_id'][0])})")
+        return out, int(np.count_nonzero(grid))
 
 
 def _empty_grid() -> pl.DataFrame:
