@@ -196,7 +196,11 @@ def _write_file(path: Path, header: bytes, samples: Path, split: str, tracks_ele
     try:
         with open(tmp, "wb") as fh:
             fh.write(header)
-            write_traj(fh, split, pq.ParquetFile(samples))
+            source = pq.ParquetFile(samples)
+            try:
+                write_traj(fh, split, source)
+            finally:
+                source.close()
             fh.write(tracks_element())
         os.replace(tmp, path)
     finally:

@@ -525,6 +525,8 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
         except BaseException:
             con.execute("rollback")
             raise
+        finally:
+            con.execute("reset preserve_insertion_order")  # the setting belongs to the database instance
     if reports and not parsed:
         reports[-1].duration_s = time.perf_counter() - t0
     return reports

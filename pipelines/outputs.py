@@ -155,9 +155,13 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig) -> l
         try:
             for split in SPLITS:
                 (staged / split).mkdir()
-            samples = {s: _SplitFile(staged / s / "samples.parquet", SAMPLE_COLUMNS, writer) for s in SPLITS}
-            tracks = {s: _SplitFile(staged / s / "tracks.parquet", TRACK_COLUMNS, writer) for s in SPLITS}
-            files = [*samples.values(), *tracks.values()]
+            samples: dict[str, _SplitFile] = {}
+            tracks: dict[str, _SplitFile] = {}
+            for split in SPLITS:  # each writer registered as it opens, so that an error closes those open
+                samples[split] = _SplitFile(staged / split / "samples.parquet", SAMPLE_COLUMNS, writer)
+                files.append(samples[split])
+                tracks[split] = _SplitFile(staged / split / "tracks.parquet", TRACK_COLUMNS, writer)
+                files.append(tracks[split])
             offsets: dict[str, list[pl.DataFrame]] = {s: [] for s in SPLITS}
             all_vehicles = con.sql("select dataset_id, vehicle_id, split from splits.vehicles").pl()
             datasets = sorted(all_vehicles["dataset_id"].unique().to_list())

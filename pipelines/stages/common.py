@@ -4,7 +4,7 @@ writing a table whole or not at all, and Pandera validation with errors that nam
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -111,14 +111,18 @@ def replace_table_from_sql(con: duckdb.DuckDBPyConnection, table: str, select_sq
 
 
 def build_validated_table(con: duckdb.DuckDBPyConnection, table: str, select_sql: str, model,
-                          params: dict | None = None) -> pl.DataFrame:
+                          params: dict | None = None,
+                          then: Callable[[duckdb.DuckDBPyConnection], None] | None = None) -> pl.DataFrame:
     """Replaces ``table`` from a SELECT and validates it with ``model`` in one transaction: a table that fails
-    its schema is rolled back and the previous one stays. Returns the validated rows."""
+    its schema is rolled back and the previous one stays. ``then`` runs in the same transaction (views over
+    the table). Returns the validated rows."""
     con.execute("begin transaction")
     try:
         replace_table_from_sql(con, table, select_sql, params)
         frame = con.sql(f"select * from {table}").pl()
         validate(model, frame, table)
+        if then is not None:
+            then(con)
         con.execute("commit")
     except BaseException:
         con.execute("rollback")

@@ -24,8 +24,8 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
         for table in ("staging.trajectories", "splits.vehicles", "features.maneuvers", "features.neighbour_grid"):
             require_table(con, table, "samples")
         frame = build_validated_table(con, TABLE, sql_text("splits_sample_rows"), SampleRows,
-                                      {"min_future_frames": protocol.min_future_frames})
-        replace_view(con, VIEW, sql_text("splits_samples"))
+                                      {"min_future_frames": protocol.min_future_frames},
+                                      then=lambda c: replace_view(c, VIEW, sql_text("splits_samples")))
         rows_in = count(con, "staging.trajectories")
         per = con.execute(
             f"select split, dataset_id, count(*) from {TABLE} group by all order by all"
