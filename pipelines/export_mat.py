@@ -51,13 +51,6 @@ MAT_HEADER_BYTES = 128
 BATCH_ROWS = 1 << 20  # rows per Parquet read: 4 MB of float32, reused pages instead of a fresh column each time
 
 
-def traj_matrix(samples: pl.DataFrame) -> np.ndarray:
-    """The N x 47 float32 ``traj`` matrix in memory (ids below 2^24 are exact in float32).
-
-    The export streams it instead (:func:`write_traj`); this is the same content for small frames."""
-    return samples.select(pl.col(list(SAMPLE_COLUMNS)).cast(pl.Float32)).to_numpy().astype(np.float32, copy=False)
-
-
 def tracks_cells(tracks: pl.DataFrame, vehicles: pl.DataFrame) -> np.ndarray:
     """The 6 x max-id object array of 3 x n float32 tracks; absent vehicles are empty 0 x 0 (MATLAB ``[]``)."""
     max_id = int(vehicles["vehicle_id"].max()) if vehicles.height else 0
@@ -176,26 +169,25 @@ def write_traj(fh: BinaryIO, split: str, samples: pq.ParquetFile) -> None:
 
 
 # -- files ----------------------------------------------------------------------------------------------------
-def encode_tracks(tracks: np.ndarray) -> tuple[bytes, bytes]:
-    """(file header, ``tracks`` as one miCOMPRESSED element): scipy encodes header and cell array uncompressed
-    (fast), and they are compressed here at :data:`ZLIB_LEVEL`."""
+def encode_tracks(tracks: np.ndarray) -> bytes:
+    """``tracks`` as one miCOMPRESSED element: scipy encodes the cell array uncompressed (fast), and it is
+    compressed here at :data:`ZLIB_LEVEL`."""
     encoded = io.BytesIO()
     scipy.io.savemat(encoded, {"tracks": tracks}, do_compression=False, oned_as="column")
     view = encoded.getbuffer()
     element = io.BytesIO()
     write_compressed(element, iter([view[MAT_HEADER_BYTES:]]), "tracks")
-    header = bytes(view[:MAT_HEADER_BYTES])
     del view
-    return header, element.getvalue()
+    return element.getvalue()
 
 
-def _write_file(path: Path, header: bytes, samples: Path, split: str, tracks_element: Callable[[], bytes]) -> None:
-    """header, ``traj`` streamed from ``samples``, then ``tracks`` (the reference saves traj first), to a
+def _write_file(path: Path, samples: Path, split: str, tracks_element: Callable[[], bytes]) -> None:
+    """The header, ``traj`` streamed from ``samples``, then ``tracks`` (the reference saves traj first), to a
     temporary name in the same folder, then one rename: the final name never holds half a file."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as fh:
-            fh.write(header)
+            fh.write(mat_header())
             source = pq.ParquetFile(samples)
             try:
                 write_traj(fh, split, source)
@@ -209,15 +201,15 @@ def _write_file(path: Path, header: bytes, samples: Path, split: str, tracks_ele
 
 def write_mat(path: Path, samples: Path, tracks: np.ndarray, split: str) -> None:
     """One .mat file: ``traj`` streamed from ``samples`` (the split's samples.parquet) and the ``tracks`` cells."""
-    header, element = encode_tracks(tracks)
-    _write_file(path, header, samples, split, lambda: element)
+    element = encode_tracks(tracks)
+    _write_file(path, samples, split, lambda: element)
 
 
-def _split_tracks(folder: Path, split: str) -> tuple[bytes, bytes, int]:
-    """(header, compressed tracks element, max vehicle id) of a split."""
+def _split_tracks(folder: Path, split: str) -> tuple[bytes, int]:
+    """(compressed tracks element, max vehicle id) of a split."""
     cells = tracks_cells(pl.read_parquet(folder / split / "tracks.parquet"),
                          pl.read_parquet(folder / split / "vehicles.parquet"))
-    return *encode_tracks(cells), cells.shape[1]
+    return encode_tracks(cells), cells.shape[1]
 
 
 def export_mat_command(warehouse: Path, out: Path) -> list[Path]:
@@ -247,9 +239,9 @@ def export_mat_command(warehouse: Path, out: Path) -> list[Path]:
 
 def _export_split(folder: Path, split: str, path: Path, tracks: Future) -> str:
     samples = folder / split / "samples.parquet"
-    _write_file(path, mat_header(), samples, split, lambda: tracks.result()[1])
+    _write_file(path, samples, split, lambda: tracks.result()[0])
     rows = pq.read_metadata(samples).num_rows
-    width = tracks.result()[2]
+    width = tracks.result()[1]
     return f"{path}: traj {rows:,} x {TRAJ_WIDTH}, tracks {DATASET_ROWS} x {width}"
 
 

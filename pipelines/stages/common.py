@@ -79,10 +79,12 @@ def read_in_order(con: duckdb.DuckDBPyConnection, table: str, columns: list[str]
     missing = [k for k in keys if k not in columns]
     if missing:
         raise ValueError(f"read_in_order({table}): the order keys {missing} must be among the columns read")
-    frame = con.sql(f"select {', '.join(columns)} from {table} where {where}").pl()
-    if not is_sorted_by(frame, keys):
-        frame = frame.sort(list(keys))
-    return frame
+    return in_order(con.sql(f"select {', '.join(columns)} from {table} where {where}").pl(), keys)
+
+
+def in_order(frame: pl.DataFrame, keys: tuple[str, ...] = STAGING_ORDER) -> pl.DataFrame:
+    """``frame`` in ``keys`` order: itself when the check finds it so already, else sorted."""
+    return frame if is_sorted_by(frame, keys) else frame.sort(list(keys))
 
 
 def validate(model, frame: pl.DataFrame, table: str) -> None:

@@ -97,13 +97,6 @@ def _fill_block(flat, grid_lane, lane_step, first, lo, size, y_s, packed_s, row_
     flat[row_of[p_ego[starts]] * (3 * CELLS) + column] = (winner & 0xFFFFFFFF).astype(np.int32)
 
 
-def neighbour_grid(frame, lane, y, vehicle, order_key) -> np.ndarray:
-    """The (n, 39) int32 grid of the rows of ONE dataset."""
-    grid = np.zeros((frame.size, 3 * CELLS), dtype=np.int32)
-    fill_grid(grid, frame, lane, y, vehicle, order_key)
-    return grid
-
-
 WORKERS = 2
 """Datasets whose grids are computed and validated at once, on threads (numpy and Polars release the GIL),
 while the caller appends finished ones to the table."""

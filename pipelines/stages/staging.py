@@ -9,7 +9,7 @@ import polars as pl
 from pipelines.config import EtlConfig
 from pipelines.report import StageReport
 from pipelines.stages.common import (
-    STAGING_ORDER, StageError, Timer, build_validated_table, connect, count, is_sorted_by, require_table, sql_text,
+    StageError, Timer, build_validated_table, connect, count, in_order, require_table, sql_text,
 )
 from schemas.staging import StagedTrajectory
 
@@ -27,8 +27,7 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
         rows_in = count(con, "raw.trajectories")
         frame = build_validated_table(con, TABLE, sql_text(SQL), StagedTrajectory)
     rows_out = frame.height
-    if not is_sorted_by(frame, STAGING_ORDER):  # the run count below needs the table's order
-        frame = frame.sort(list(STAGING_ORDER))
+    frame = in_order(frame)  # the run count below needs the table's order
     short = frame.filter((pl.col("row_pos") == 0) & (pl.col("vehicle_rows") < MIN_TRACK_ROWS))
     short_vehicles, short_rows = short.height, int(short["vehicle_rows"].sum())
     capped = int((frame["lane_id"] != frame["raw_lane_id"]).sum())

@@ -92,7 +92,6 @@ def test_streamed_traj_and_tracks_load_like_savemat(tmp_path):
     expected = samples.cast(pl.Float32).to_numpy()
     assert mat["traj"].dtype == np.float32 and mat["traj"].shape == (3001, 47)
     assert np.array_equal(mat["traj"], expected)
-    assert np.array_equal(mat["traj"], export_mat.traj_matrix(samples))
 
     ref = scipy.io.loadmat(io.BytesIO(_reference({"traj": expected, "tracks": cells})))
     assert mat["tracks"].shape == ref["tracks"].shape == (6, 11)
