@@ -14,10 +14,10 @@ import pandera.polars as pa
 import polars as pl
 
 from schemas.splits import GRID_COLUMNS, grid_ids_non_negative
-from schemas.staging import check_row_key_unique
+from schemas.staging import RowKeyed
 
 
-class ManeuverLabels(pa.DataFrameModel):
+class ManeuverLabels(RowKeyed):
     """features.maneuvers."""
 
     dataset_id: pl.Int8 = pa.Field(isin=[1, 2, 3, 4, 5, 6])
@@ -32,11 +32,6 @@ class ManeuverLabels(pa.DataFrameModel):
     class Config:
         strict = True
         coerce = False
-
-    @pa.dataframe_check(name="row_key_unique")
-    def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        """(dataset_id, line_number) identifies a row."""
-        return check_row_key_unique(data.lazyframe)
 
 
 def grid_ids_present(frame: pl.DataFrame) -> bool:
@@ -80,7 +75,7 @@ def _dataset_ids_present(frame: pl.DataFrame) -> bool:
     return True
 
 
-class NeighbourGrid(pa.DataFrameModel):
+class NeighbourGrid(RowKeyed):
     """features.neighbour_grid: dataset_id, vehicle_id, frame_id, line_number, grid_00 .. grid_38 (Int32)."""
 
     dataset_id: pl.Int8 = pa.Field(isin=[1, 2, 3, 4, 5, 6])
@@ -93,13 +88,8 @@ class NeighbourGrid(pa.DataFrameModel):
         strict = True
         coerce = False
 
-    @pa.dataframe_check(name="row_key_unique")
-    def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        """(dataset_id, line_number) identifies a row."""
-        return check_row_key_unique(data.lazyframe)
-
     @pa.dataframe_check(name="grid_ids_non_negative")
-    def non_negative_ids(cls, data: pa.PolarsData) -> pl.LazyFrame:
+    def grid_ids_non_negative(cls, data: pa.PolarsData) -> pl.LazyFrame:
         return grid_ids_non_negative(data.lazyframe)
 
     @pa.dataframe_check(name="39_grid_columns")

@@ -61,7 +61,7 @@ VEHICLE_COLUMNS: dict[str, str] = {
 import pandera.polars as pa  # noqa: E402
 import polars as pl  # noqa: E402
 
-from schemas.staging import check_row_key_unique  # noqa: E402
+from schemas.staging import RowKeyed  # noqa: E402
 
 SPLIT_NAMES = ["train", "val", "test"]
 
@@ -74,6 +74,14 @@ def grid_ids_non_negative(lf: pl.LazyFrame) -> pl.LazyFrame:
 
 def _one_split_per_vehicle(lf: pl.LazyFrame) -> pl.LazyFrame:
     return lf.select(pl.col("split").n_unique().over("dataset_id", "vehicle_id") == 1)
+
+
+class SplitRows(RowKeyed):
+    """Base of the tables of split rows: keyed by (dataset_id, line_number), each vehicle in one split."""
+
+    @pa.dataframe_check(name="vehicle_in_one_split")
+    def vehicle_in_one_split(cls, data: pa.PolarsData) -> pl.LazyFrame:
+        return _one_split_per_vehicle(data.lazyframe)
 
 
 class VehicleSplit(pa.DataFrameModel):
@@ -143,7 +151,7 @@ class SplitSample(pa.DataFrameModel):
         coerce = False
 
     @pa.dataframe_check(name="grid_ids_non_negative")
-    def non_negative_ids(cls, data: pa.PolarsData) -> pl.LazyFrame:
+    def grid_ids_non_negative(cls, data: pa.PolarsData) -> pl.LazyFrame:
         return grid_ids_non_negative(data.lazyframe)
 
     @pa.dataframe_check(name="47_reference_columns")
@@ -151,7 +159,7 @@ class SplitSample(pa.DataFrameModel):
         return data.lazyframe.collect_schema().names() == list(SAMPLE_COLUMNS)
 
 
-class SplitSamples(SplitSample):
+class SplitSamples(SplitSample, SplitRows):
     """splits.samples (a DuckDB view over splits.sample_rows and the features): :class:`SplitSample` plus
     ``split`` and the row's first raw ``line_number``; a vehicle belongs to exactly one split."""
 
@@ -162,22 +170,13 @@ class SplitSamples(SplitSample):
         strict = True
         coerce = False
 
-    @pa.dataframe_check(name="row_key_unique")
-    def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        """(dataset_id, line_number) identifies a row."""
-        return check_row_key_unique(data.lazyframe)
-
     @pa.dataframe_check(name="47_reference_columns")
     def reference_columns(cls, data: pa.PolarsData) -> bool:
         names = data.lazyframe.collect_schema().names()
         return names == ["split", *SAMPLE_COLUMNS, "line_number"]
 
-    @pa.dataframe_check(name="vehicle_in_one_split")
-    def one_split(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        return _one_split_per_vehicle(data.lazyframe)
 
-
-class SampleRows(pa.DataFrameModel):
+class SampleRows(SplitRows):
     """splits.sample_rows: one row per eligible (dataset, vehicle, frame row) of a split (spec 2.6), with the
     first six reference columns and the row's first raw ``line_number``; a vehicle belongs to exactly one
     split. The view splits.samples adds the labels and the grid (:class:`SplitSamples`)."""
@@ -195,15 +194,6 @@ class SampleRows(pa.DataFrameModel):
         strict = True
         ordered = True
         coerce = False
-
-    @pa.dataframe_check(name="row_key_unique")
-    def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        """(dataset_id, line_number) identifies a row."""
-        return check_row_key_unique(data.lazyframe)
-
-    @pa.dataframe_check(name="vehicle_in_one_split")
-    def one_split(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        return _one_split_per_vehicle(data.lazyframe)
 
 
 class SplitTrack(pa.DataFrameModel):

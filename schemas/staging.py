@@ -34,7 +34,18 @@ def check_row_key_unique(lf: pl.LazyFrame) -> bool | pl.LazyFrame:
     return lf.select(row_key_unique_expr())
 
 
-class StagedTrajectory(pa.DataFrameModel):
+class RowKeyed(pa.DataFrameModel):
+    """Base of every table whose rows are identified by (dataset_id, line_number): its uniqueness check.
+    Shared checks keep method name = check name: pandera names an inherited check after its method when
+    the same check is built for a second model."""
+
+    @pa.dataframe_check(name="row_key_unique")
+    def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
+        """(dataset_id, line_number) identifies a row."""
+        return check_row_key_unique(data.lazyframe)
+
+
+class StagedTrajectory(RowKeyed):
     """staging.trajectories."""
 
     dataset_id: pl.Int8 = pa.Field(isin=[1, 2, 3, 4, 5, 6])
@@ -57,11 +68,6 @@ class StagedTrajectory(pa.DataFrameModel):
     class Config:
         strict = True
         coerce = False
-
-    @pa.dataframe_check(name="row_key_unique")
-    def row_key_unique(cls, data: pa.PolarsData) -> pl.LazyFrame:
-        """(dataset_id, line_number) identifies a row."""
-        return check_row_key_unique(data.lazyframe)
 
     @pa.dataframe_check(name="positions_coherent")
     def positions_coherent(cls, data: pa.PolarsData) -> pl.LazyFrame:
