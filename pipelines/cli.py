@@ -94,6 +94,31 @@ def serve(
 
 
 @app.command()
+def download(
+    raw: Path = typer.Option(..., help="Raw folder to fill (created if missing); then `ngsim etl --raw` it."),
+    source: str = typer.Option("fhwa", help="fhwa: the six FHWA .txt files (from the two location zips); "
+                                            "datagov: one combined-layout CSV per freeway from the CSV API."),
+    mirror: Optional[str] = typer.Option(None, help="Fetch the same file names from this http(s) folder instead."),
+    progress: bool = typer.Option(True, help="Show the progress bars."),
+) -> None:
+    """Download the real NGSIM US-101 and I-80 data (data.transportation.gov 8ect-6jqj): resumable, verified."""
+    from pipelines.download import DownloadError, download_command
+
+    try:
+        report = download_command(raw=raw, source=source, mirror=mirror, progress=progress)
+    except DownloadError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    for name, action, size in report.actions:
+        typer.echo(f"{action:>10}  {size:>14,} bytes  {name}")
+    for line in report.warnings:
+        typer.echo(f"warning: {line}", err=True)
+    mb = report.bytes_transferred / 1e6
+    typer.echo(f"{mb:,.1f} MB transferred in {report.seconds:.1f} s; manifest {raw / '.ngsim-download.json'}; "
+               f"next: ngsim etl --raw {raw}")
+
+
+@app.command()
 def demo(
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
     minutes: float = typer.Option(3.0, help="Minutes of simulated traffic per file."),
