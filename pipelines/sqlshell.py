@@ -1,32 +1,53 @@
-"""`ngsim sql`: SQL over the last published warehouse, in one session that shows both files' tables.
+"""`ngsim sql`: read-only SQL over the last published warehouse, in a sandbox that cannot change a file.
 
-The session is an in-memory DuckDB database. For each statement it attaches the *published* ``ngsim.duckdb``
-and ``eval.duckdb`` read-only, (re)creates one view per table under the same schema-qualified name
-(``raw.trajectories``, ``staging.*``, ``features.*``, ``splits.*``, ``meta.step_keys``, ``eval.runs``,
-``eval.results``), runs the statement, fetches its rows and detaches again. Writers never touch the published
-files in place (they build a private copy and publish it by atomic rename, see :mod:`schemas.warehouse`), so:
+Every statement runs in a fresh in-memory DuckDB session built for it and closed after it:
 
-- a statement sees the tables of the last completed run, whole, even while a flow is writing the next one;
-- the prompt holds no file between statements, so an open prompt never blocks a flow;
-- every statement sees the newest published snapshot (re-attached each time).
+1. the *published* ``ngsim.duckdb`` and ``eval.duckdb`` are attached ``READ_ONLY``, and one view per table is
+   created under the same schema-qualified name (``raw.trajectories``, ``staging.*``, ``features.*``,
+   ``splits.*``, ``meta.step_keys``, ``eval.runs``, ``eval.results``);
+2. then the session is locked down: ``enable_external_access = false`` (no file outside the attached ones, no
+   extension install or load, no network), ``allowed_directories`` = the warehouse's ``splits/`` folder (its
+   Parquet files may be read with ``read_parquet``), no extension autoload/autoinstall, and
+   ``lock_configuration = true`` so that no statement can undo any of it;
+3. the statement is parsed by DuckDB first, and only queries run: ``SELECT`` (which includes ``FROM``,
+   ``WITH``, ``DESCRIBE``, ``SHOW``, ``SUMMARIZE``, ``VALUES``) and ``EXPLAIN [ANALYZE]`` of one. Everything
+   else (``ATTACH``/``DETACH``, ``COPY``, ``EXPORT``, ``INSTALL``/``LOAD``, ``SET``, ``PRAGMA``, ``CALL``, DDL,
+   DML, transactions) is refused with a message naming the statement, before anything runs.
 
-Tables created in the session (``create table t as ...``) live in memory and vanish on exit.
+So no statement can write a file: the only files it reaches are the two DuckDB files (attached read-only) and
+the published Parquet (readable only, since nothing but a query runs). Results go to the terminal, or, with
+``--out FILE --format csv|parquet|json``, to a file that this tool (not DuckDB) writes outside the warehouse.
+
+Writers never touch the published files in place (they build a private copy and publish it by atomic rename,
+see :mod:`schemas.warehouse`), so a statement sees the tables of the last completed run, whole, even while a
+flow is writing the next one; a session holds no file between statements, so it never blocks a flow.
 """
 
 from __future__ import annotations
 
+import os
+import re
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import duckdb
+import polars as pl
 
 from schemas.warehouse import Warehouse, WarehouseError
 
 DATABASES = {"ngsim_db": "ngsim.duckdb", "eval_db": "eval.duckdb"}
 """Catalog alias -> published file name inside the warehouse."""
 LOCK_WAIT_S = 3.0
+QUERY_TYPES = frozenset({duckdb.StatementType.SELECT})
+"""The statements a session runs; EXPLAIN is allowed when what it explains is one of these."""
+OUT_FORMATS = ("csv", "parquet", "json")
+_EXPLAIN = re.compile(r"^\s*explain(\s+analy[sz]e)?\s", re.IGNORECASE)
+
+
+class SqlRefused(ValueError):
+    """A statement the read-only session does not run, or an output file it does not write."""
 
 
 @dataclass
@@ -39,6 +60,70 @@ class QueryResult:
     notes: list[str] = field(default_factory=list)
 
 
+def _quote_literal(text: str) -> str:
+    return "'" + text.replace("'", "''") + "'"
+
+
+def _quote_name(text: str) -> str:
+    return '"' + text.replace('"', '""') + '"'
+
+
+def checked_statements(sql: str) -> list[str]:
+    """The statements of ``sql``, each a query; SqlRefused naming the first one that is not (nothing has run)."""
+    statements = duckdb.extract_statements(sql)
+    if not statements:
+        raise SqlRefused("no statement to run")
+    for number, st in enumerate(statements, start=1):
+        kind = st.type
+        text = st.query.strip().rstrip(";").strip()
+        if kind == duckdb.StatementType.EXPLAIN:
+            inner = _EXPLAIN.sub("", text, count=1)
+            inner_types = [s.type for s in duckdb.extract_statements(inner)] if inner != text else []
+            if len(inner_types) == 1 and inner_types[0] in QUERY_TYPES:
+                continue
+        elif kind in QUERY_TYPES:
+            continue
+        what = kind.name.replace("_", " ")
+        where = f"statement {number} of {len(statements)}, " if len(statements) > 1 else ""
+        raise SqlRefused(
+            f"refused a {what} statement ({where}{text[:60]!r}): `ngsim sql` is read-only and runs only queries (SELECT, WITH, "
+            "FROM, DESCRIBE, SHOW, SUMMARIZE, EXPLAIN); it attaches nothing, copies, exports, sets, installs or "
+            "loads nothing. To save a result, pass --out FILE --format csv|parquet|json"
+        )
+    return [st.query for st in statements]
+
+
+def check_out_path(out: Path, warehouse_root: Path, fmt: str) -> Path:
+    """The resolved output path; SqlRefused when it is inside the warehouse, a folder, or its folder is missing."""
+    if fmt not in OUT_FORMATS:
+        raise SqlRefused(f"--format {fmt!r}: expected one of {', '.join(OUT_FORMATS)}")
+    target = Path(out).expanduser().resolve()  # follows symlinks: a link into the warehouse is inside it
+    root = Path(warehouse_root).resolve()
+    if target == root or root in target.parents:
+        raise SqlRefused(f"--out {out}: {target} is inside the warehouse {root}; the warehouse is read-only "
+                         "for `ngsim sql`, write results somewhere else")
+    if target.is_dir():
+        raise SqlRefused(f"--out {out}: {target} is a folder; expected a file name")
+    if not target.parent.is_dir():
+        raise SqlRefused(f"--out {out}: the folder {target.parent} does not exist")
+    return target
+
+
+def write_result(frame: pl.DataFrame, target: Path, fmt: str) -> None:
+    """Writes ``frame`` to ``target`` whole or not at all (a temporary name beside it, then one rename)."""
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    try:
+        if fmt == "csv":
+            frame.write_csv(tmp)
+        elif fmt == "parquet":
+            frame.write_parquet(tmp)
+        else:
+            frame.write_json(tmp)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 class Inspector:
     """A read-only SQL session over one warehouse folder; holds no warehouse file between statements."""
 
@@ -46,11 +131,9 @@ class Inspector:
         self.wh = Warehouse(warehouse_dir)
         if not self.wh.root.is_dir():
             raise WarehouseError(f"warehouse folder {self.wh.root} does not exist; run `ngsim etl` first")
-        self.con = duckdb.connect()  # in-memory: the session's own catalog of views
-        self._views: set[tuple[str, str]] = set()
 
     def close(self) -> None:
-        self.con.close()
+        """Nothing to release: each statement's session is closed when it ends."""
 
     def __enter__(self) -> "Inspector":
         return self
@@ -58,82 +141,105 @@ class Inspector:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    # -- attach / views ------------------------------------------------------------------------------
-    def _attach(self, alias: str, path: Path) -> str | None:
+    # -- the sandbox ---------------------------------------------------------------------------------
+    def _attach(self, con: duckdb.DuckDBPyConnection, alias: str, path: Path) -> str | None:
         """Attaches ``path`` read-only; returns a note instead when it cannot be read right now."""
         deadline = time.monotonic() + LOCK_WAIT_S
         while True:
             try:
-                self.con.execute(f"ATTACH '{path}' AS {alias} (READ_ONLY)")
+                con.execute(f"ATTACH {_quote_literal(str(path))} AS {alias} (READ_ONLY)")
                 return None
             except duckdb.IOException as exc:
-                # only a writer that opens the published file in place can hold it; wait briefly, then skip
-                if time.monotonic() > deadline:
-                    return f"{path.name} is being written in place right now; its tables are left out ({exc})"
-                time.sleep(0.2)
+                # only a writer that opens the published file in place can hold its lock: wait briefly, then skip
+                if "lock" in str(exc).lower() and time.monotonic() < deadline:
+                    time.sleep(0.2)
+                    continue
+                return self._unreadable(path, exc)
+            except duckdb.Error as exc:
+                return self._unreadable(path, exc)
 
-    def _refresh_views(self) -> list[str]:
-        notes: list[str] = []
-        attached: list[str] = []
-        for alias, name in DATABASES.items():
-            path = self.wh.root / name
-            if not path.exists():
-                continue
-            note = self._attach(alias, path)
-            if note:
-                notes.append(note)
-            else:
-                attached.append(alias)
-        wanted: dict[tuple[str, str], str] = {}
-        if attached:
-            rows = self.con.execute(
-                "select database_name, schema_name, table_name from duckdb_tables() where database_name in ("
-                + ", ".join(f"'{a}'" for a in attached) + ")"
-                " union all select database_name, schema_name, view_name from duckdb_views()"
-                " where not internal and database_name in (" + ", ".join(f"'{a}'" for a in attached) + ")"
-            ).fetchall()
-            for db, schema, table in rows:
-                wanted.setdefault((schema, table), f'{db}."{schema}"."{table}"')
-        for schema, table in self._views - set(wanted):
-            self.con.execute(f'drop view if exists memory."{schema}"."{table}"')
-        for (schema, table), source in wanted.items():
-            self.con.execute(f'create schema if not exists memory."{schema}"')
-            self.con.execute(f'create or replace view memory."{schema}"."{table}" as select * from {source}')
-        self._views = set(wanted)
-        return notes
+    def _unreadable(self, path: Path, exc: BaseException) -> str:
+        return (f"{path} is not a readable DuckDB file right now, its tables are left out; "
+                f"`ngsim check --warehouse {self.wh.root}` says what is wrong ({exc})")
 
-    def _detach(self) -> None:
-        attached = {r[0] for r in self.con.execute("select database_name from duckdb_databases()").fetchall()}
-        for alias in DATABASES:
-            if alias in attached:
-                self.con.execute(f"DETACH {alias}")
+    def session(self) -> tuple[duckdb.DuckDBPyConnection, list[str], set[str]]:
+        """A fresh locked-down session: (connection, notes, schema-qualified names of the views it shows)."""
+        con = duckdb.connect(config={"autoload_known_extensions": False, "autoinstall_known_extensions": False})
+        try:
+            notes: list[str] = []
+            attached: list[str] = []
+            for alias, name in DATABASES.items():
+                path = self.wh.root / name
+                if not path.exists():
+                    continue
+                note = self._attach(con, alias, path)
+                if note:
+                    notes.append(note)
+                else:
+                    attached.append(alias)
+            views: dict[tuple[str, str], str] = {}
+            for alias in attached:
+                rows = con.execute(
+                    "select schema_name, table_name from duckdb_tables() where database_name = $db union all "
+                    "select schema_name, view_name from duckdb_views() where not internal and database_name = $db",
+                    {"db": alias},
+                ).fetchall()
+                for schema, table in rows:
+                    views.setdefault((schema, table), f"{alias}.{_quote_name(schema)}.{_quote_name(table)}")
+            for (schema, table), source in views.items():
+                con.execute(f"create schema if not exists memory.{_quote_name(schema)}")
+                con.execute(f"create or replace view memory.{_quote_name(schema)}.{_quote_name(table)} as "
+                            f"select * from {source}")
+            con.execute("set allowed_directories = $dirs", {"dirs": [str(self.wh.splits_root) + os.sep]})
+            con.execute("set enable_external_access = false")
+            con.execute("set lock_configuration = true")
+        except BaseException:
+            con.close()
+            raise
+        return con, notes, {f"{s}.{t}" for s, t in views}
 
     # -- queries -------------------------------------------------------------------------------------
-    def query(self, sql: str, max_rows: int | None = None) -> QueryResult:
-        """Runs ``sql`` against the newest published snapshot of both files."""
-        notes = self._refresh_views()
+    def _run(self, sql: str, fetch):
+        statements = checked_statements(sql)
+        con, notes, _ = self.session()
         try:
-            rel = self.con.sql(sql)
-            if rel is None:  # a statement without a result (e.g. create table in the session)
-                return QueryResult([], [], notes=notes)
-            columns = list(rel.columns)
-            rows = rel.fetchall() if max_rows is None else rel.limit(max_rows + 1).fetchall()
+            for st in statements[:-1]:
+                con.execute(st).fetchall()
+            rel = con.sql(statements[-1])
+            return fetch(rel), notes
         finally:
-            self._detach()
+            con.close()
+
+    def query(self, sql: str, max_rows: int | None = None) -> QueryResult:
+        """Runs the queries of ``sql`` against the newest published snapshot of both files (the last one's rows)."""
+
+        def fetch(rel):
+            if rel is None:
+                return [], []
+            rows = rel.fetchall() if max_rows is None else rel.limit(max_rows + 1).fetchall()
+            return list(rel.columns), rows
+
+        (columns, rows), notes = self._run(sql, fetch)
         truncated = max_rows is not None and len(rows) > max_rows
         return QueryResult(columns, rows[:max_rows] if truncated else rows, truncated, notes)
 
+    def query_frame(self, sql: str) -> tuple[pl.DataFrame, list[str]]:
+        """All rows of the last query of ``sql`` as a Polars frame, and the session's notes."""
+        return self._run(sql, lambda rel: pl.DataFrame() if rel is None else rel.pl())
+
     def tables(self) -> list[str]:
         """Schema-qualified names of every table the session shows."""
-        self._refresh_views()
-        self._detach()
-        return sorted(f"{s}.{t}" for s, t in self._views)
+        con, _, views = self.session()
+        con.close()
+        return sorted(views)
 
 
 # -- CLI -------------------------------------------------------------------------------------------------
 HELP = """Statements end with ';'. Meta commands: .tables  .help  .quit
 Tables: raw.*, staging.*, features.*, splits.*, meta.step_keys (ngsim.duckdb), eval.runs, eval.results
-(eval.duckdb), always from the last completed run. Tables you create here live in memory only."""
+(eval.duckdb), always from the last completed run. Read-only: queries only (SELECT, WITH, DESCRIBE, SHOW,
+SUMMARIZE, EXPLAIN); read_parquet() reaches the published splits/ folder and nothing else.
+To save a result: ngsim sql "SELECT ..." --out FILE --format csv|parquet|json"""
 
 
 def _print_result(console, res: QueryResult, elapsed: float) -> None:
@@ -154,14 +260,33 @@ def _print_result(console, res: QueryResult, elapsed: float) -> None:
     console.print(f"{len(res.rows)} rows{more} ({elapsed:.2f} s)", highlight=False)
 
 
+def _error(console, exc: BaseException) -> None:
+    console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+
+
 def _run_one(console, insp: Inspector, sql: str, max_rows: int) -> bool:
     t0 = time.perf_counter()
     try:
         res = insp.query(sql, max_rows=max_rows)
-    except duckdb.Error as exc:
-        console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    except (duckdb.Error, SqlRefused) as exc:
+        _error(console, exc)
         return False
     _print_result(console, res, time.perf_counter() - t0)
+    return True
+
+
+def _save_one(console, insp: Inspector, sql: str, target: Path, fmt: str) -> bool:
+    t0 = time.perf_counter()
+    try:
+        frame, notes = insp.query_frame(sql)
+        write_result(frame, target, fmt)
+    except (duckdb.Error, SqlRefused, pl.exceptions.PolarsError, OSError) as exc:
+        _error(console, exc)
+        return False
+    for note in notes:
+        console.print(f"[yellow]note:[/] {note}", highlight=False)
+    console.print(f"{frame.height} rows x {frame.width} columns written to {target} ({fmt}, "
+                  f"{time.perf_counter() - t0:.2f} s)", highlight=False)
     return True
 
 
@@ -198,24 +323,33 @@ def interactive(insp: Inspector, console, max_rows: int) -> None:
             buffer.clear()
 
 
-def sql_command(query: str | None, warehouse: Path, max_rows: int = 200) -> None:
-    """`ngsim sql [QUERY]`: one statement, or an interactive prompt when none is given."""
+def sql_command(query: str | None, warehouse: Path, max_rows: int = 200, out: Path | None = None,
+                fmt: str = "csv") -> None:
+    """`ngsim sql [QUERY] [--out FILE --format csv|parquet|json]`: one statement (or those piped in), or an
+    interactive prompt when none is given and stdin is a terminal."""
     import typer
     from rich.console import Console
 
     console = Console()
+    errors = Console(stderr=True)
     try:
         insp = Inspector(warehouse)
-    except WarehouseError as exc:
-        Console(stderr=True).print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        target = check_out_path(out, insp.wh.root, fmt) if out is not None else None
+    except (WarehouseError, SqlRefused) as exc:
+        _error(errors, exc)
         raise typer.Exit(1)
     with insp:
-        if query is not None:
-            if not _run_one(console, insp, query, max_rows):
-                raise typer.Exit(1)
-        elif sys.stdin.isatty():
+        if query is None and (target is not None or not sys.stdin.isatty()):
+            query = sys.stdin.read()
+            if not query.strip():
+                if target is not None:
+                    _error(errors, "--out needs a query (as the argument or on stdin)")
+                    raise typer.Exit(1)
+                return
+        if query is None:
             interactive(insp, console, max_rows)
-        else:  # statements piped in
-            text = sys.stdin.read()
-            if text.strip() and not _run_one(console, insp, text, max_rows):
+        elif target is not None:
+            if not _save_one(errors, insp, query, target, fmt):
                 raise typer.Exit(1)
+        elif not _run_one(console, insp, query, max_rows):
+            raise typer.Exit(1)

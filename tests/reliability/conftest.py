@@ -1,0 +1,44 @@
+"""Fixtures of the reliability tests: the simulator's six files (small) and a warehouse the real ETL built from
+them, made once per session; tests that change a warehouse work on a copy (:func:`warehouse_copy`)."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import pytest
+
+SIM_MINUTES = 0.25
+SIM_SEED = 5
+
+
+@pytest.fixture(scope="session")
+def sim_raw(tmp_path_factory) -> Path:
+    """What `ngsim synth` writes (six fhwa-txt files, seed 5, 0.25 min each; about 5 s here), once a session."""
+    from pipelines.synth import write_dataset
+
+    out = tmp_path_factory.mktemp("reliab-raw") / "raw"
+    write_dataset(out, seed=SIM_SEED, minutes=SIM_MINUTES)
+    return out
+
+
+@pytest.fixture(scope="session")
+def built_warehouse(sim_raw, tmp_path_factory) -> Path:
+    """A warehouse built by the plain ETL runner from ``sim_raw``; never modified by a test."""
+    from pipelines.etl import run_etl
+
+    wh = tmp_path_factory.mktemp("reliab-wh") / "warehouse"
+    run_etl(sim_raw, wh)
+    return wh
+
+
+@pytest.fixture
+def warehouse_copy(built_warehouse, tmp_path) -> Path:
+    return Path(shutil.copytree(built_warehouse, tmp_path / "warehouse"))
+
+
+def tree_hashes(root: Path) -> dict[str, str]:
+    """sha256 of every file under ``root`` (the writer-lock files of .build excepted), by relative path."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and not p.name.endswith(".lock")}
