@@ -23,8 +23,41 @@ from trajmodel.train import pick_device
 LATERAL = ["keep lane", "left change", "right change"]
 
 
+UNIFORM_SPATIAL = 1 / 40  # the weight of each of the 40 slots when attention is uniform
+
+
 class NoAttention(ValueError):
     pass
+
+
+def spatial_figure(res: dict):
+    """The mean spatial weights on the 3x13 grid, one panel per lateral maneuver, all on ONE colour scale centred
+    on the uniform level 1/40 (white; red above, blue below), so near-uniform weights do not read as structure."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import Normalize
+
+    s = res["spatial"]
+    means = []
+    for c in range(len(LATERAL)):
+        sel = res["lateral"] == c
+        means.append((s[sel].mean(0) if sel.any() else np.full(40, np.nan), int(sel.sum())))
+    grids = [np.stack([m[0:39:3], m[1:39:3], m[2:39:3]]) for m, _ in means]  # lanes x cells
+    finite = np.concatenate([g[np.isfinite(g)] for g in grids] + [np.array([UNIFORM_SPATIAL])])
+    # at least +-20 % of uniform, so that deviations of a few per cent stay pale instead of filling the scale
+    half = max(float(np.abs(finite - UNIFORM_SPATIAL).max()), 0.2 * UNIFORM_SPATIAL)
+    norm = Normalize(UNIFORM_SPATIAL - half, UNIFORM_SPATIAL + half)
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), constrained_layout=True)
+    for ax, name, grid, (mean, n) in zip(axes, LATERAL, grids, means):
+        im = ax.imshow(grid, cmap="RdBu_r", norm=norm, aspect="auto")
+        ax.set_yticks([0, 1, 2], ["left", "same", "right"])
+        ax.set_xticks(range(13), [f"{15 * k - 90:d}" for k in range(13)], fontsize=6)
+        ax.set_title(f"{name} ({n} samples); target slot weight {mean[39]:.3f}", fontsize=8)
+    axes[-1].set_xlabel("longitudinal offset of the cell (ft, + = ahead)")
+    bar = fig.colorbar(im, ax=list(axes), shrink=0.9)
+    bar.ax.axhline(UNIFORM_SPATIAL, color="k", lw=1.5)
+    bar.set_label(f"mean weight, one scale for all panels (line: uniform 1/40 = {UNIFORM_SPATIAL:.3f})", fontsize=7)
+    fig.suptitle(f"{res['model']}: spatial attention on the 3x13 grid", fontsize=9)
+    return fig
 
 
 @torch.no_grad()
@@ -74,6 +107,7 @@ def export(warehouse_dir: Path, run_id: str, split: str = "test", max_samples: i
             if sel.any():
                 ax.plot(labels, t[sel][:, -6:].mean(0), marker="o", label=f"{name} ({sel.sum()})")
         ax.plot(labels, t[:, -6:].mean(0), "k--", label="all")
+        ax.axhline(1 / t.shape[1], color="grey", lw=1, ls=":", label=f"uniform 1/{t.shape[1]}")
         ax.set_xlabel("history step (0.2 s)")
         ax.set_ylabel("mean temporal attention weight")
         ax.set_title(f"{res['model']}: temporal attention, last 6 of 16 steps", fontsize=9)
@@ -85,19 +119,7 @@ def export(warehouse_dir: Path, run_id: str, split: str = "test", max_samples: i
         summary["temporal_mean"] = t.mean(0).tolist()
     if "spatial" in res:
         s = res["spatial"]
-        fig, axes = plt.subplots(3, 1, figsize=(7, 5.5))
-        for c, (ax, name) in enumerate(zip(axes, LATERAL)):
-            sel = res["lateral"] == c
-            mean = s[sel].mean(0) if sel.any() else np.full(40, np.nan)
-            grid = np.stack([mean[0:39:3], mean[1:39:3], mean[2:39:3]])  # lanes x cells
-            im = ax.imshow(grid, cmap="viridis", aspect="auto")
-            ax.set_yticks([0, 1, 2], ["left", "same", "right"])
-            ax.set_xticks(range(13), [f"{15 * k - 90:d}" for k in range(13)], fontsize=6)
-            ax.set_title(f"{name} ({int(sel.sum())} samples); target slot weight {mean[39]:.3f}", fontsize=8)
-            fig.colorbar(im, ax=ax)
-        axes[-1].set_xlabel("longitudinal offset of the cell (ft, + = ahead)")
-        fig.suptitle(f"{res['model']}: spatial attention on the 3x13 grid", fontsize=9)
-        fig.tight_layout()
+        fig = spatial_figure(res)
         files["spatial_png"] = str(folder / f"attention-spatial-{split}.png")
         fig.savefig(files["spatial_png"], dpi=120)
         plt.close(fig)

@@ -83,23 +83,37 @@ def _write(warehouse_dir: Path, rows: list[dict], protocol: str) -> dict:
             "raw 10 Hz tracks; not comparable with the other rows, spec 4.6).\n") if protocol == "sta" else "\n"
     stem.with_suffix(".md").write_text("\n".join(md) + "\n" + note)
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for r in rows:
-        if r["unit"] != "m":
-            continue
-        xs = HORIZONS[protocol]
-        pts = [(x, v) for x, v in zip(xs, r["values"]) if v is not None]
-        style = "--" if r["source"].startswith("published") else "-"
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], style, marker="o", ms=3,
-                label=f"{r['model']} ({'published' if style == '--' else 'measured'})")
-    ax.set_xlabel("prediction horizon (s)")
-    ax.set_ylabel("RMSE (m)")
-    ax.set_title("RMSE per step: measured (solid) vs published on real NGSIM (dashed)", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    draw_rmse(ax, rows, protocol)
     fig.tight_layout()
     fig.savefig(stem.with_suffix(".png"), dpi=120)
     plt.close(fig)
     return {"csv": str(stem.with_suffix(".csv")), "md": str(stem.with_suffix(".md")), "png": str(stem.with_suffix(".png"))}
+
+
+def draw_rmse(ax, rows: list[dict], protocol: str) -> list[str]:
+    """RMSE per horizon of every row on a log axis, so that one bad run (metres off) does not squash the rest.
+    Rows in feet (the physics-notebook protocol, 0.1 s steps) are converted to metres and drawn dotted at their own
+    horizons rather than dropped. Returns the labels of rows with no positive value to draw (noted by the caller)."""
+    skipped = []
+    for r in rows:
+        in_ft = r["unit"] == "ft"
+        xs = NOTEBOOK_HORIZONS if in_ft else HORIZONS[protocol]
+        pts = [(x, v * FT_TO_M if in_ft else v) for x, v in zip(xs, r["values"]) if v is not None and v > 0]
+        if not pts:
+            skipped.append(r["model"])
+            continue
+        published = r["source"].startswith("published")
+        style = ":" if in_ft else "--" if published else "-"
+        label = f"{r['model']} ({'published' if published else 'measured'}{', ft→m' if in_ft else ''})"
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], style, marker="s" if published else "o", ms=3,
+                alpha=0.85 if published else 1.0, label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("prediction horizon (s)")
+    ax.set_ylabel("RMSE (m, log scale)")
+    ax.set_title("RMSE per step: measured (solid), published on real NGSIM (dashed), physics rule (dotted)", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2, loc="best")
+    return skipped
 
 
 def ft_note(v_ft: float) -> str:
