@@ -24,11 +24,14 @@ from typing import BinaryIO
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 import scipy.io
+import typer
 
+from pipelines.integrity import verify_splits
 from schemas.splits import SAMPLE_COLUMNS
-from schemas.warehouse import Warehouse
+from schemas.warehouse import Warehouse, WarehouseError
 
 MAT_NAMES = {"train": "TrainSet.mat", "val": "ValSet.mat", "test": "TestSet.mat"}
 DATASET_ROWS = 6
@@ -48,6 +51,7 @@ ZLIB_LEVEL = 1
 """zlib's fastest level, not scipy's default 6: on the full-scale splits it compressed traj 1.9x faster into
 files ~10 % larger, and the float track coordinates 3x faster and slightly smaller."""
 MAT_HEADER_BYTES = 128
+MAT_TEXT_BYTES = 116  # the descriptive text at the start of the header
 BATCH_ROWS = 1 << 20  # rows per Parquet read: 4 MB of float32, reused pages instead of a fresh column each time
 
 
@@ -181,13 +185,13 @@ def encode_tracks(tracks: np.ndarray) -> bytes:
     return element.getvalue()
 
 
-def _write_file(path: Path, samples: Path, split: str, tracks_element: Callable[[], bytes]) -> None:
+def _write_file(path: Path, samples: Path, split: str, tracks_element: Callable[[], bytes], version: str = "") -> None:
     """The header, ``traj`` streamed from ``samples``, then ``tracks`` (the reference saves traj first), to a
     temporary name in the same folder, then one rename: the final name never holds half a file."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as fh:
-            fh.write(mat_header())
+            fh.write(mat_header(version))
             source = pq.ParquetFile(samples)
             try:
                 write_traj(fh, split, source)
@@ -199,10 +203,10 @@ def _write_file(path: Path, samples: Path, split: str, tracks_element: Callable[
         tmp.unlink(missing_ok=True)
 
 
-def write_mat(path: Path, samples: Path, tracks: np.ndarray, split: str) -> None:
+def write_mat(path: Path, samples: Path, tracks: np.ndarray, split: str, version: str = "") -> None:
     """One .mat file: ``traj`` streamed from ``samples`` (the split's samples.parquet) and the ``tracks`` cells."""
     element = encode_tracks(tracks)
-    _write_file(path, samples, split, lambda: element)
+    _write_file(path, samples, split, lambda: element, version)
 
 
 def _split_tracks(folder: Path, split: str) -> tuple[bytes, int]:
@@ -223,30 +227,43 @@ def export_mat_command(warehouse: Path, out: Path) -> list[Path]:
     from pipelines.memory import tune_process_memory
 
     tune_process_memory()
-    folder = Warehouse(warehouse).current_splits()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {split: out / name for split, name in MAT_NAMES.items()}
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        files = {}
-        for split in ("train", "val", "test"):  # FIFO: a file's tracks job always starts before the file job
-            tracks = pool.submit(_split_tracks, folder, split)
-            files[split] = pool.submit(_export_split, folder, split, paths[split], tracks)
-        for split in ("train", "val", "test"):
-            print(files[split].result())
+    try:
+        folder = Warehouse(warehouse).current_splits()
+        damaged = verify_splits(folder)
+        if damaged:
+            raise WarehouseError(f"the published splits {folder} are damaged: {'; '.join(damaged)}; "
+                                 f"`ngsim etl --warehouse {warehouse}` rebuilds them")
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = {split: out / name for split, name in MAT_NAMES.items()}
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            files = {}
+            for split in ("train", "val", "test"):  # FIFO: a file's tracks job always starts before the file job
+                tracks = pool.submit(_split_tracks, folder, split)
+                files[split] = pool.submit(_export_split, folder, split, paths[split], tracks)
+            for split in ("train", "val", "test"):
+                print(files[split].result())
+    except (WarehouseError, OSError, ValueError, pa.ArrowException, pl.exceptions.PolarsError) as exc:
+        typer.echo(f"error: export-mat from {warehouse}: {exc}", err=True)
+        raise typer.Exit(1) from None
     return [paths[s] for s in ("train", "val", "test")]
 
 
 def _export_split(folder: Path, split: str, path: Path, tracks: Future) -> str:
     samples = folder / split / "samples.parquet"
-    _write_file(path, samples, split, lambda: tracks.result()[0])
+    _write_file(path, samples, split, lambda: tracks.result()[0], folder.name)
     rows = pq.read_metadata(samples).num_rows
     width = tracks.result()[1]
     return f"{path}: traj {rows:,} x {TRAJ_WIDTH}, tracks {DATASET_ROWS} x {width}"
 
 
-def mat_header() -> bytes:
-    """The 128-byte MAT v5 header (text with the creation time, version, byte order), as scipy writes it."""
+def mat_header(version: str = "") -> bytes:
+    """The 128-byte MAT v5 header: 116 bytes of text, the 8-byte subsystem offset, version 0x0100 and the
+    byte-order mark, laid out as scipy writes them. scipy's text carries the creation time, so two exports of
+    one warehouse would differ; this text names the split version instead, and the same warehouse gives
+    byte-identical files."""
     encoded = io.BytesIO()
     scipy.io.savemat(encoded, {})
-    return encoded.getvalue()[:MAT_HEADER_BYTES]
+    header = encoded.getvalue()[:MAT_HEADER_BYTES]
+    text = f"MATLAB 5.0 MAT-file, Platform: posix, written by ngsim export-mat, split version {version or '-'}"
+    return text.encode("ascii", "replace")[:MAT_TEXT_BYTES].ljust(MAT_TEXT_BYTES, b" ") + header[MAT_TEXT_BYTES:]

@@ -159,13 +159,30 @@ class Warehouse:
                 f"{pointer} does not exist: the warehouse {self.root} has no published splits; "
                 f"run `ngsim etl --warehouse {self.root}` first"
             )
-        folder = self.splits_root / pointer.read_text().strip()
-        if not (folder / "manifest.json").exists():
-            raise WarehouseError(f"{folder}/manifest.json is missing: the split version named in {pointer} is incomplete")
+        try:
+            name = pointer.read_bytes().decode("ascii").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise WarehouseError(f"{pointer} cannot be read as a split version name ({exc}); "
+                                 f"`ngsim etl --warehouse {self.root}` publishes the splits again") from None
+        if not name.isalnum():  # a version is a hex digest: nothing else may name a folder (no '..', no '/')
+            raise WarehouseError(f"{pointer} is damaged: it holds {name[:40]!r}, expected the name of a split "
+                                 f"version folder; `ngsim etl --warehouse {self.root}` publishes the splits again")
+        folder = self.splits_root / name
+        if not (folder / "manifest.json").is_file():
+            raise WarehouseError(f"{folder}/manifest.json is missing: the split version named in {pointer} is "
+                                 f"incomplete; `ngsim etl --warehouse {self.root}` publishes the splits again")
         return folder
 
     def splits_manifest(self) -> dict:
-        return json.loads((self.current_splits() / "manifest.json").read_text())
+        path = self.current_splits() / "manifest.json"
+        try:
+            manifest = json.loads(path.read_bytes())
+        except (OSError, ValueError) as exc:
+            raise WarehouseError(f"{path} is damaged ({exc}); `ngsim etl --warehouse {self.root}` publishes the "
+                                 "splits again") from None
+        if not isinstance(manifest, dict):
+            raise WarehouseError(f"{path} is damaged: expected a JSON object")
+        return manifest
 
     def publish_splits(self, staged: Path, version: str, keep: int = 2) -> Path:
         """Moves a fully written split folder into place as ``splits/<version>`` and points CURRENT at it.

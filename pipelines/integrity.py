@@ -1,0 +1,294 @@
+"""The published warehouse carries its own checksums, and says where its data came from.
+
+The manifest of every published split version (``splits/<version>/manifest.json``) gets three blocks, written
+by the publish step (:func:`manifest_fields`):
+
+- ``checksums``: ``{"files": {"<split>/<name>.parquet": {"sha256", "bytes"}}, "tables": {"<schema>.<table>":
+  {"rows", "hash"}}}``: the sha256 of every published Parquet file, and a content hash of every table of
+  ``ngsim.duckdb`` (the ``meta`` schema excepted: it records the run itself). A table's hash is the row count
+  and the sum of DuckDB's 64-bit ``hash()`` of each row's columns: it changes when a row is deleted, added or
+  altered, whatever the file's page layout, and costs about 0.1 s per 2 M rows. It detects damage; it is not a
+  cryptographic seal against someone forging rows on purpose.
+- ``datasets``: the datasets present in raw.trajectories (id, location, period, rows).
+- ``provenance``: ``{"source": "simulator" | "real", "simulator": {"seed", "minutes", "version"} | null,
+  "files": [{"name", "sha256", "bytes"}]}``. The source is "simulator" only when every ingested file's sha256
+  equals the one that `ngsim synth` recorded for it in the raw folder's hidden sidecar ``.ngsim-synth.json``.
+
+:func:`verify_warehouse` compares a warehouse with its manifest and names each problem; `ngsim check` prints
+them, and `ngsim etl` asks :func:`database_problems` before it trusts a skip (a damaged ``ngsim.duckdb`` is
+rebuilt from the raw files, damaged splits are published again).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import stat
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import duckdb
+
+from schemas.raw import DATASETS
+from schemas.warehouse import Warehouse, WarehouseError
+
+SIDECAR = ".ngsim-synth.json"
+"""Written by `ngsim synth` into the raw folder: generator, version, seed, minutes, format, noise, files."""
+PROVENANCE_TABLE = "meta.provenance"
+"""One row (``provenance`` JSON) recorded by the ETL after ingestion, read by the publish step."""
+UNCHECKED_SCHEMAS = ("meta",)
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 22):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _quote(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+# -- what the manifest records ---------------------------------------------------------------------------
+def table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, dict]:
+    """``{"schema.table": {"rows", "hash"}}`` of every base table of the connection's database (not views),
+    the :data:`UNCHECKED_SCHEMAS` excepted."""
+    tables = con.execute(
+        "select schema_name, table_name from duckdb_tables() where database_name = current_database() "
+        "and not internal order by all").fetchall()
+    out = {}
+    for schema, table in tables:
+        if schema in UNCHECKED_SCHEMAS:
+            continue
+        cols = [c for (c,) in con.execute(
+            "select column_name from duckdb_columns() where database_name = current_database() and "
+            "schema_name = ? and table_name = ? order by column_index", [schema, table]).fetchall()]
+        rows, total = con.execute(
+            f"select count(*), coalesce(sum(hash({', '.join(map(_quote, cols))})::hugeint), 0)::varchar "
+            f"from {_quote(schema)}.{_quote(table)}").fetchall()[0]
+        out[f"{schema}.{table}"] = {"rows": int(rows), "hash": str(total)}
+    return out
+
+
+def file_checksums(folder: Path) -> dict[str, dict]:
+    """``{"<relative path>": {"sha256", "bytes"}}`` of every Parquet file under a split folder."""
+    return {str(p.relative_to(folder)): {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+            for p in sorted(folder.rglob("*.parquet"))}
+
+
+def datasets_present(con: duckdb.DuckDBPyConnection) -> list[dict]:
+    rows = con.execute("select dataset_id, count(*) from raw.trajectories group by all order by all").fetchall()
+    return [{"id": int(ds), "location": DATASETS[ds][0], "period": DATASETS[ds][1], "rows": int(n)}
+            for ds, n in rows if ds in DATASETS]
+
+
+def read_sidecar(raw_dir: Path) -> dict | None:
+    """The simulator's sidecar of a raw folder, or None when there is none or it is not a JSON object."""
+    path = Path(raw_dir) / SIDECAR
+    try:
+        data = json.loads(path.read_bytes())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def provenance(files: list[tuple[str, str, int]], sidecar: dict | None) -> dict:
+    """The manifest's provenance block for the ingested ``files`` (name, sha256, bytes) and the sidecar."""
+    listed = sidecar.get("files") if isinstance(sidecar, dict) else None
+    simulated = (isinstance(listed, dict) and bool(files)
+                 and all(listed.get(name) == sha for name, sha, _ in files))
+    simulator = None
+    if simulated:
+        simulator = {"seed": sidecar.get("seed"), "minutes": sidecar.get("minutes"),
+                     "version": sidecar.get("version")}
+    return {"source": "simulator" if simulated else "real", "simulator": simulator,
+            "files": [{"name": n, "sha256": s, "bytes": int(b)} for n, s, b in sorted(files)]}
+
+
+def record_provenance(db_path: Path, raw_dir: Path) -> dict:
+    """Writes :data:`PROVENANCE_TABLE` into the build copy ``db_path`` from raw.ingest_log and the raw folder's
+    sidecar; returns the block."""
+    con = duckdb.connect(str(db_path))
+    try:
+        files = con.execute("select source_file, sha256, size_bytes from raw.ingest_log order by 1").fetchall()
+        block = provenance(files, read_sidecar(raw_dir))
+        con.execute("create schema if not exists meta")
+        con.execute(f"create or replace table {PROVENANCE_TABLE} (provenance varchar)")
+        con.execute(f"insert into {PROVENANCE_TABLE} values (?)", [json.dumps(block, sort_keys=True)])
+    finally:
+        con.close()
+    return block
+
+
+def manifest_fields(con: duckdb.DuckDBPyConnection, staged: Path) -> dict:
+    """``checksums``, ``datasets`` and ``provenance`` of a split version being published: ``con`` is the
+    build copy of ngsim.duckdb (its tables final), ``staged`` the split folder with every Parquet file
+    written."""
+    have = {f"{s}.{t}" for s, t in con.execute("select schema_name, table_name from duckdb_tables()").fetchall()}
+    block = None
+    if PROVENANCE_TABLE in have:
+        rows = con.execute(f"select provenance from {PROVENANCE_TABLE}").fetchall()
+        block = json.loads(rows[0][0]) if rows else None
+    if block is None:  # a sequence that did not record it: the files, with no sidecar to vouch for them
+        files = con.execute("select source_file, sha256, size_bytes from raw.ingest_log order by 1").fetchall()
+        block = provenance(files, None)
+    return {"checksums": {"files": file_checksums(staged), "tables": table_checksums(con)},
+            "datasets": datasets_present(con), "provenance": block}
+
+
+# -- verification ----------------------------------------------------------------------------------------
+@dataclass
+class CheckReport:
+    """What `ngsim check` found: ``problems`` name what is wrong (empty = the warehouse matches its manifest),
+    ``checked`` what was verified."""
+
+    warehouse: Path
+    problems: list[str] = field(default_factory=list)
+    checked: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    database_damaged: bool = False
+    splits_damaged: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def verify_splits(folder: Path, manifest: dict | None = None) -> list[str]:
+    """What is wrong with a published split folder against its manifest's file checksums (empty when all
+    match; a manifest without checksums is checked for presence of the files only)."""
+    folder = Path(folder)
+    if manifest is None:
+        try:
+            manifest = json.loads((folder / "manifest.json").read_bytes())
+        except (OSError, ValueError) as exc:
+            return [f"{folder / 'manifest.json'} is unreadable ({exc})"]
+    expected = (manifest.get("checksums") or {}).get("files") if isinstance(manifest, dict) else None
+    if not isinstance(expected, dict):
+        return []
+    problems = []
+    for rel, want in sorted(expected.items()):
+        path = folder / rel
+        try:
+            st = path.lstat()
+        except OSError:
+            problems.append(f"{path} is missing")
+            continue
+        if not stat.S_ISREG(st.st_mode):
+            problems.append(f"{path} is not a regular file")
+        elif st.st_size != want.get("bytes"):
+            problems.append(f"{path} has {st.st_size:,} bytes, the manifest says {want.get('bytes'):,}")
+        elif sha256_file(path) != want.get("sha256"):
+            problems.append(f"{path}: its sha256 differs from the manifest's (the file was changed)")
+    for path in sorted(folder.rglob("*.parquet")):
+        if str(path.relative_to(folder)) not in expected:
+            problems.append(f"{path} is not in the manifest")
+    return problems
+
+
+def database_problems(db_path: Path, manifest: dict | None) -> list[str]:
+    """What is wrong with a published ngsim.duckdb against the manifest's table checksums (empty when it opens
+    and every recorded table matches; only the opening is checked when the manifest records none)."""
+    db_path = Path(db_path)
+    try:
+        con = duckdb.connect(str(db_path), read_only=True)
+    except duckdb.Error as exc:
+        return [f"{db_path} cannot be opened as a DuckDB database ({str(exc).splitlines()[0]})"]
+    try:
+        expected = (manifest or {}).get("checksums", {}).get("tables")
+        if not isinstance(expected, dict):
+            return []
+        try:
+            got = table_checksums(con)
+        except duckdb.Error as exc:
+            return [f"{db_path} cannot be read ({str(exc).splitlines()[0]})"]
+    finally:
+        con.close()
+    problems = []
+    for table, want in sorted(expected.items()):
+        have = got.get(table)
+        if have is None:
+            problems.append(f"{db_path}: table {table} is missing")
+        elif have["rows"] != want.get("rows"):
+            problems.append(f"{db_path}: table {table} has {have['rows']:,} rows, the manifest says "
+                            f"{want.get('rows'):,}")
+        elif have["hash"] != want.get("hash"):
+            problems.append(f"{db_path}: table {table} has the recorded row count but other contents")
+    for table in sorted(set(got) - set(expected)):
+        problems.append(f"{db_path}: table {table} is not in the manifest")
+    return problems
+
+
+def published_manifest(wh: Warehouse) -> tuple[dict | None, str | None]:
+    """(manifest of the published split version, None) or (None, why it cannot be read)."""
+    try:
+        return wh.splits_manifest(), None
+    except WarehouseError as exc:
+        return None, str(exc)
+
+
+def verify_warehouse(warehouse_dir: Path) -> CheckReport:
+    """Every check `ngsim check` makes: the folder, the splits pointer, the manifest, each Parquet file's sha256,
+    each table of ngsim.duckdb against its recorded content hash, eval.duckdb opening read-only."""
+    wh = Warehouse(Path(warehouse_dir))
+    report = CheckReport(wh.root)
+    if not wh.root.is_dir():
+        report.problems.append(f"warehouse folder {wh.root} does not exist; run `ngsim etl --warehouse {wh.root}`")
+        report.database_damaged = report.splits_damaged = True
+        return report
+    manifest, why = published_manifest(wh)
+    if manifest is None:
+        report.problems.append(why)
+        report.splits_damaged = True
+    else:
+        folder = wh.current_splits()
+        problems = verify_splits(folder, manifest)
+        report.problems += problems
+        report.splits_damaged = bool(problems)
+        if "checksums" not in manifest:
+            report.notes.append(f"{folder}/manifest.json records no checksums (written before they existed); "
+                                "only the files' presence and the database's opening were checked")
+        else:
+            report.checked.append(f"{len(manifest['checksums']['files'])} Parquet files of {folder.name} (sha256)")
+        present = [d["id"] for d in manifest.get("datasets", [])]
+        if "datasets" in manifest and sorted(present) != sorted(DATASETS):
+            missing = [f"{ds} ({' '.join(DATASETS[ds][:2])})" for ds in DATASETS if ds not in present]
+            report.notes.append(f"the published splits hold {len(present)} of the 6 datasets; missing: "
+                                + ", ".join(missing))
+    if not wh.db_path.exists():
+        report.problems.append(f"{wh.db_path} is missing")
+        report.database_damaged = True
+    else:
+        problems = database_problems(wh.db_path, manifest)
+        report.problems += problems
+        report.database_damaged = bool(problems)
+        if manifest and "checksums" in manifest and not problems:
+            report.checked.append(f"{len(manifest['checksums']['tables'])} tables of {wh.db_path.name} (content hash)")
+    if wh.eval_db_path.exists():
+        try:
+            duckdb.connect(str(wh.eval_db_path), read_only=True).close()
+            report.checked.append(f"{wh.eval_db_path.name} opens read-only")
+        except duckdb.Error as exc:
+            report.problems.append(f"{wh.eval_db_path} cannot be opened ({str(exc).splitlines()[0]})")
+    return report
+
+
+def check_command(warehouse: Path) -> CheckReport:
+    """`ngsim check --warehouse DIR`: prints what was verified and every problem; exit 1 when there is one."""
+    import typer
+
+    report = verify_warehouse(warehouse)
+    for line in report.checked:
+        typer.echo(f"ok: {line}")
+    for line in report.notes:
+        typer.echo(f"note: {line}")
+    for line in report.problems:
+        typer.echo(f"DAMAGED: {line}", err=True)
+    if report.problems:
+        typer.echo(f"{len(report.problems)} problem(s) in {report.warehouse}; `ngsim etl --warehouse "
+                   f"{report.warehouse}` rebuilds what is damaged from the raw files", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"warehouse {report.warehouse} matches its manifest")
+    return report
