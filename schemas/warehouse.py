@@ -21,6 +21,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Iterator
@@ -164,7 +165,7 @@ class Warehouse:
         except (OSError, UnicodeDecodeError) as exc:
             raise WarehouseError(f"{pointer} cannot be read as a split version name ({exc}); "
                                  f"`ngsim etl --warehouse {self.root}` publishes the splits again") from None
-        if not name.isalnum():  # a version is a hex digest: nothing else may name a folder (no '..', no '/')
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]{0,127}", name):  # a plain folder name: no '..', no '/'
             raise WarehouseError(f"{pointer} is damaged: it holds {name[:40]!r}, expected the name of a split "
                                  f"version folder; `ngsim etl --warehouse {self.root}` publishes the splits again")
         folder = self.splits_root / name
