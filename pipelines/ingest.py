@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import stat
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -37,6 +38,7 @@ from pipelines.layouts import (
     POLARS_TYPES,
     IngestError,
     Layout,
+    check_bounds,
     connect,
     detect_layout,
     parse_lines,
@@ -140,14 +142,34 @@ def file_sha256(path: Path) -> str:
 
 
 def list_raw_files(raw_dir: Path) -> list[Path]:
-    """The files of the raw folder, sorted by name (hidden files and sub-folders are not raw data)."""
+    """The files of the raw folder, sorted by name. Hidden names are not raw data; every other entry must be a
+    regular, readable file (IngestError naming it otherwise)."""
     raw_dir = Path(raw_dir)
     if not raw_dir.is_dir():
         what = "is not a folder" if raw_dir.exists() else "does not exist"
         raise IngestError(
             f"raw folder {raw_dir} {what}; put the NGSIM files there or run `ngsim synth --out {raw_dir}`"
         )
-    return sorted(p for p in raw_dir.iterdir() if p.is_file() and not p.name.startswith("."))
+    entries = sorted(p for p in raw_dir.iterdir() if not p.name.startswith("."))
+    for p in entries:
+        require_readable_file(p)
+    return entries
+
+
+def require_readable_file(path: Path) -> None:
+    """IngestError unless ``path`` is a regular file this process can read: a folder, a device, a socket, a
+    dangling link or an unreadable file in the raw folder would otherwise drop its dataset in silence."""
+    remedy = "every entry of the raw folder must be a regular, readable NGSIM file (hidden names excepted)"
+    try:
+        mode = path.stat().st_mode  # follows a symlink to its target
+        if stat.S_ISREG(mode):
+            with open(path, "rb") as fh:
+                fh.read(1)
+            return
+    except OSError as exc:
+        raise IngestError(f"{path}: cannot be read ({exc.strerror or exc}); {remedy}") from None
+    kind = "a folder" if stat.S_ISDIR(mode) else "not a regular file"
+    raise IngestError(f"{path} is {kind}; {remedy}: move it out of the raw folder")
 
 
 def dataset_for_name(name: str) -> int:
@@ -299,9 +321,11 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
     t0 = time.perf_counter()
     path = Path(path)
     name = path.name
-    if not path.is_file():
-        raise IngestError(f"{path}: no such file")
-    data = path.read_bytes()
+    require_readable_file(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise IngestError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     sha = hashlib.sha256(data).hexdigest()
     if not data or data.isspace():  # isspace stops at the first byte that is not blank
         raise IngestError(f"{name}: the file is empty ({len(data)} bytes); expected NGSIM trajectory rows")
@@ -344,6 +368,7 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
         rows = rows.with_columns(pl.lit(fhwa_dataset, pl.Int8).alias("dataset_id"))
     rows = _to_contract(rows, name)
     # Data checks here, on the frame in memory and in parallel per file; load_parsed re-checks the schema.
+    check_bounds(rows, name)  # file, line and column of a value outside schemas.raw.RANGES
     _validate(RawTrajectory, rows, name, "raw.trajectories")
     _validate(RawReject, rejects, name, "raw.rejects")
     rows_skipped = sum(n for _, n in skipped)

@@ -22,7 +22,7 @@ import duckdb
 import numpy as np
 import polars as pl
 
-from schemas.raw import DATAGOV_HEADER, FHWA_HEADER, LAYOUTS, SOURCE_COLUMNS
+from schemas.raw import DATAGOV_HEADER, FHWA_HEADER, LAYOUTS, RANGES, SOURCE_COLUMNS
 
 
 class IngestError(ValueError):
@@ -395,3 +395,35 @@ def parse_lines(
         .sort("line_number", "column_name")
     )
     return rows, rej
+
+
+_SPELLED = {c.lower(): c for c in (*DATAGOV_HEADER, *FHWA_HEADER)}
+
+
+def _bound(value: float) -> str:
+    return f"{value:,g}" if abs(value) < 1e6 else f"{value:.0f}"
+
+
+def check_bounds(rows: pl.DataFrame, source_file: str, limit: int = 5) -> None:
+    """IngestError naming file, line, column, value and the expected range for the first ``limit`` values of
+    ``rows`` (contract columns with ``line_number``) outside :data:`schemas.raw.RANGES`; a missing value counts
+    as outside."""
+    present = [c for c in RANGES if c in rows.columns]
+    outside = {c: ~pl.col(c).is_between(RANGES[c][0], RANGES[c][1]).fill_null(False) | pl.col(c).is_null()
+               for c in present}
+    flagged = rows.select("line_number", *present, *[e.alias(f"outside:{c}") for c, e in outside.items()]).filter(
+        pl.any_horizontal(pl.col(f"outside:{c}") for c in present))
+    if not flagged.height:
+        return
+    found = []
+    for r in flagged.head(limit).iter_rows(named=True):
+        for c in present:
+            if r[f"outside:{c}"]:
+                low, high, unit = RANGES[c]
+                found.append(f"line {r['line_number']}, column {_SPELLED.get(c, c)}: {r[c]!r}, expected "
+                             f"{_bound(low)} to {_bound(high)} ({unit})")
+    more = f"; and more on {flagged.height - limit:,} other lines" if flagged.height > limit else ""
+    raise IngestError(
+        f"{source_file}: {flagged.height:,} of {rows.height:,} data lines hold values outside the realistic "
+        f"range (schemas/raw.py RANGES): " + "; ".join(found[: 2 * limit]) + more
+    )

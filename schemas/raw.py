@@ -116,41 +116,71 @@ INGEST_LOG_COLUMNS: dict[str, str] = {
 
 _PERIODS = sorted({period for _, period, _ in DATASETS.values()})
 
+# Realistic bounds of every source column, inclusive: (low, high, unit and why). Ingestion refuses a row outside
+# them at parse time, naming file, line and column (pipelines.layouts.check_bounds); RawTrajectory enforces the
+# same bounds. Site facts from shared/spec/ngsim-traffic-facts.md (S3 = the NGSIM data dictionary).
+RANGES: dict[str, tuple[float, float, str]] = {
+    "vehicle_id": (1, 100_000, "an id; real files number up to a few thousand vehicles per file"),
+    "frame_id": (0, 1_000_000, "0.1 s frames; a 15-min file spans about 9,000-12,000"),
+    "total_frames": (1, 1_000_000, "frames of the vehicle's track"),
+    "global_time": (1_104_537_600_000, 1_136_073_600_000, "ms since 1970: the NGSIM recordings are in 2005 (UTC)"),
+    "local_x": (-50.0, 200.0, "ft from the section's left edge; the sections are 58-72 ft wide plus ramps"),
+    "local_y": (-100.0, 3_000.0, "ft from the entry edge; the sections are 1,640 ft (I-80) and 2,100 ft (US-101)"),
+    "global_x": (5_000_000.0, 7_500_000.0, "ft, CA State Plane (NAD83), the two sites' region"),
+    "global_y": (1_000_000.0, 3_000_000.0, "ft, CA State Plane (NAD83), the two sites' region"),
+    "v_length": (0.5, 150.0, "ft"),
+    "v_width": (0.5, 30.0, "ft"),
+    "v_class": (1, 3, "1 motorcycle, 2 auto, 3 truck"),
+    "v_vel": (0.0, 200.0, "ft/s (136 mph)"),
+    "v_acc": (-50.0, 50.0, "ft/s² (about 1.5 g; real data saturates at ±11.2)"),
+    "lane_id": (1, 9, "lanes 1-6 with ramps 7-8 at US-101, 1-7 at I-80"),
+    "preceding": (0, 100_000, "a vehicle id, 0 = none"),
+    "following": (0, 100_000, "a vehicle id, 0 = none"),
+    "space_headway": (0.0, 10_000.0, "ft, front to front"),
+    "time_headway": (0.0, 10_000.0, "s; 9999.99 when the own speed is 0"),
+}
+"""Columns without an entry (the combined CSV's zone and movement codes) are kept as they come."""
+
+
+def _bounded(column: str) -> pa.Field:
+    low, high, _ = RANGES[column]
+    return pa.Field(in_range={"min_value": low, "max_value": high})
+
 
 class RawTrajectory(pa.DataFrameModel):
-    """raw.trajectories (feet, ft/s, ft/s², 0.1 s frames). Beyond types and the key, only values that no
-    trajectory can have are refused (negative sizes or speeds, unknown classes and lanes); raw keeps what the
-    file says otherwise, staging cleans."""
+    """raw.trajectories (feet, ft/s, ft/s², 0.1 s frames). Beyond types and the key, every source column is
+    held to the realistic bounds of :data:`RANGES` (non-finite numbers never pass); raw keeps what the file says
+    otherwise, staging cleans."""
 
     dataset_id: pl.Int8 = pa.Field(isin=list(DATASETS))
     location: pl.String = pa.Field(isin=list(FREEWAY_LOCATIONS))
     period: pl.String = pa.Field(isin=_PERIODS)
     source_file: pl.String = pa.Field(str_length={"min_value": 1})
     line_number: pl.Int32 = pa.Field(ge=1)
-    vehicle_id: pl.Int32 = pa.Field(ge=1)
-    frame_id: pl.Int32 = pa.Field(ge=0)
-    total_frames: pl.Int32 = pa.Field(ge=1)
-    global_time: pl.Int64 = pa.Field(gt=0)
-    local_x: pl.Float64
-    local_y: pl.Float64
-    global_x: pl.Float64
-    global_y: pl.Float64
-    v_length: pl.Float64 = pa.Field(gt=0.0, le=150.0)
-    v_width: pl.Float64 = pa.Field(gt=0.0, le=30.0)
+    vehicle_id: pl.Int32 = _bounded("vehicle_id")
+    frame_id: pl.Int32 = _bounded("frame_id")
+    total_frames: pl.Int32 = _bounded("total_frames")
+    global_time: pl.Int64 = _bounded("global_time")
+    local_x: pl.Float64 = _bounded("local_x")
+    local_y: pl.Float64 = _bounded("local_y")
+    global_x: pl.Float64 = _bounded("global_x")
+    global_y: pl.Float64 = _bounded("global_y")
+    v_length: pl.Float64 = _bounded("v_length")
+    v_width: pl.Float64 = _bounded("v_width")
     v_class: pl.Int8 = pa.Field(isin=[1, 2, 3])
-    v_vel: pl.Float64 = pa.Field(ge=0.0, le=250.0)
-    v_acc: pl.Float64  # real data saturates at ±11.2 ft/s² (SOURCES.md); raw keeps any finite value
-    lane_id: pl.Int8 = pa.Field(in_range={"min_value": 1, "max_value": 9})
+    v_vel: pl.Float64 = _bounded("v_vel")
+    v_acc: pl.Float64 = _bounded("v_acc")
+    lane_id: pl.Int8 = _bounded("lane_id")
     o_zone: pl.Int16 = pa.Field(nullable=True)
     d_zone: pl.Int16 = pa.Field(nullable=True)
     int_id: pl.Int16 = pa.Field(nullable=True)
     section_id: pl.Int16 = pa.Field(nullable=True)
     direction: pl.Int16 = pa.Field(nullable=True)
     movement: pl.Int16 = pa.Field(nullable=True)
-    preceding: pl.Int32 = pa.Field(ge=0)
-    following: pl.Int32 = pa.Field(ge=0)
-    space_headway: pl.Float64 = pa.Field(ge=0.0)
-    time_headway: pl.Float64 = pa.Field(ge=0.0)
+    preceding: pl.Int32 = _bounded("preceding")
+    following: pl.Int32 = _bounded("following")
+    space_headway: pl.Float64 = _bounded("space_headway")
+    time_headway: pl.Float64 = _bounded("time_headway")
 
     class Config:
         strict = True

@@ -56,7 +56,7 @@ def test_an_implausible_value_stops_the_ingest(tmp_path):
     rows = sample_rows(1)
     rows[5]["v_class"] = 9
     write_txt(raw / download_name(1), rows)
-    with pytest.raises(IngestError, match=r"trajectories-0750am-0805am.txt: rows fail the raw.trajectories schema.*v_class"):
+    with pytest.raises(IngestError, match=r"trajectories-0750am-0805am.txt: .*line 6, column v_Class: 9, expected 1 to 3"):
         ingest_folder(raw, tmp_path / "w.duckdb")
 
 
