@@ -177,6 +177,21 @@ def attention(
 
 
 @app.command()
+def report(
+    warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda (for the gallery's predictions and attention)"),
+) -> None:
+    """One self-contained HTML page of the results (no network, images inline): WAREHOUSE/reports/index.html."""
+    from trajmodel.report import build_report
+
+    try:
+        path = build_report(warehouse, device)
+    except _handled() as err:
+        _fail(err)
+    console.print(f"written: {path}")
+
+
+@app.command()
 def runs(warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder.")) -> None:
     """List the training runs of eval.runs."""
     from trajmodel.runs import all_runs

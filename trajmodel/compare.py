@@ -84,8 +84,7 @@ def _write(warehouse_dir: Path, rows: list[dict], protocol: str) -> dict:
     stem.with_suffix(".md").write_text("\n".join(md) + "\n" + note)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     draw_rmse(ax, rows, protocol)
-    fig.tight_layout()
-    fig.savefig(stem.with_suffix(".png"), dpi=120)
+    fig.savefig(stem.with_suffix(".png"), dpi=120, bbox_inches="tight")
     plt.close(fig)
     return {"csv": str(stem.with_suffix(".csv")), "md": str(stem.with_suffix(".md")), "png": str(stem.with_suffix(".png"))}
 
@@ -112,7 +111,7 @@ def draw_rmse(ax, rows: list[dict], protocol: str) -> list[str]:
     ax.set_ylabel("RMSE (m, log scale)")
     ax.set_title("RMSE per step: measured (solid), published on real NGSIM (dashed), physics rule (dotted)", fontsize=9)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, ncol=2, loc="best")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return skipped
 
 
