@@ -42,21 +42,24 @@ def etl(
     dask_address: Optional[str] = typer.Option(None, help="Run per-file tasks on this Dask scheduler."),
 ) -> None:
     """Run the ngsim-etl flow in-process: ingest, stages, validated Parquet splits."""
-    from pipelines.etl import prefect_api
-    from schemas.warehouse import WarehouseError
+    from pipelines.ingest import IngestError, list_raw_files
 
-    if not raw.is_dir():
-        typer.echo(f"error: raw folder {raw.resolve()} does not exist; create it with `ngsim synth --out {raw}`", err=True)
-        raise typer.Exit(1)
     try:
-        with prefect_api(warehouse):  # before Prefect is imported: its settings are read once
-            from pipelines.flows import etl_command
-
-            etl_command(raw=raw, warehouse=warehouse, max_reject_fraction=max_reject_fraction,
-                        dask_address=dask_address)
-    except WarehouseError as exc:  # the local Prefect server did not start
+        list_raw_files(raw)  # a missing raw folder is told before Prefect is imported and a server started
+    except IngestError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)
+    from pipelines.orchestration.common import EXPECTED_ERRORS
+    from pipelines.orchestration.etl_flow import print_report, run_etl_flow
+    from pipelines.orchestration.server import prefect_api
+
+    try:
+        with prefect_api(warehouse, say=lambda line: typer.echo(line, err=True)):
+            out = run_etl_flow(raw, warehouse, max_reject_fraction, dask_address)
+    except EXPECTED_ERRORS as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    print_report(out, warehouse)
 
 
 @app.command("export-mat")
@@ -88,7 +91,7 @@ def serve(
     eval_cron: str = typer.Option("0 3 * * *", help="Cron schedule of trajmodel-eval (UTC)."),
 ) -> None:
     """Serve the ngsim-etl and trajmodel-eval deployments (starts a local Prefect server unless PREFECT_API_URL is set)."""
-    from pipelines.serve import serve_command
+    from pipelines.orchestration.serve import serve_command
 
     serve_command(warehouse=warehouse, raw=raw, eval_cron=eval_cron)
 

@@ -15,3 +15,9 @@ class EtlConfig:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+DEFAULT_WAREHOUSE = "warehouse"
+"""The warehouse folder every command uses unless told otherwise (relative to the working directory)."""
+DEFAULT_RAW = "warehouse/raw"
+"""The raw folder of `ngsim etl`, `ngsim synth` and `ngsim serve` unless told otherwise."""

@@ -6,17 +6,21 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import typer
+from rich.console import Console
+from rich.markdown import Markdown
+from rich.table import Table
+
+from pipelines.ingest import file_sha256, list_raw_files
+from pipelines.orchestration.common import EXPECTED_ERRORS
+from pipelines.orchestration.etl_flow import run_etl_flow
+from pipelines.orchestration.server import prefect_api
+from pipelines.report import StageReport, markdown_table
+from pipelines.synth import write_dataset
+from schemas.warehouse import Warehouse
+
 
 def demo_command(warehouse: Path, minutes: float = 3.0, seed: int = 0) -> None:
-    import typer
-    from rich.console import Console
-    from rich.markdown import Markdown
-    from rich.table import Table
-
-    from pipelines.etl import prefect_api
-    from pipelines.synth import write_dataset
-    from schemas.warehouse import Warehouse, WarehouseError
-
     warehouse = Path(warehouse).resolve()
     raw = warehouse / "raw"
     console = Console()
@@ -24,21 +28,11 @@ def demo_command(warehouse: Path, minutes: float = 3.0, seed: int = 0) -> None:
     console.print(f"simulating {minutes:g} min of traffic per file (seed {seed}) into {raw} ...")
     write_dataset(raw, seed=seed, minutes=minutes)
     try:
-        with prefect_api(warehouse):  # before Prefect is imported
-            from pipelines.flows import _expected_errors, run_etl_flow
-
-            try:
-                out = run_etl_flow(raw, warehouse)
-            except _expected_errors() as exc:
-                err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-                raise typer.Exit(1)
-    except WarehouseError as exc:
+        with prefect_api(warehouse, say=lambda line: err.print(line, highlight=False, soft_wrap=True)):
+            out = run_etl_flow(raw, warehouse)
+    except EXPECTED_ERRORS as exc:
         err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
-
-    from pipelines.report import StageReport, markdown_table
-
-    from pipelines.ingest import file_sha256, list_raw_files
 
     reports = [StageReport(**r) for r in out["reports"]]
     loaded = {r.stage.removeprefix("ingest:"): r for r in reports if r.stage.startswith("ingest:")}
@@ -52,12 +46,7 @@ def demo_command(warehouse: Path, minutes: float = 3.0, seed: int = 0) -> None:
     console.print(generated)
     table = markdown_table(reports)
     console.print(Markdown(table) if console.is_terminal else table, soft_wrap=True)
-    wh = Warehouse(warehouse)
-    try:
-        manifest = wh.splits_manifest()
-    except WarehouseError:
-        console.print("no splits published (the feature stages are not wired in yet)")
-        return
+    manifest = Warehouse(warehouse).splits_manifest()
     splits = Table(title=f"published splits (data version {manifest['data_version']})", header_style="bold")
     for col in ("split", "samples", "vehicles", "track rows"):
         splits.add_column(col, justify="right")

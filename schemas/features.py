@@ -3,7 +3,7 @@
 
 - ``features.maneuvers``: lateral 1 keep / 2 left / 3 right (lane at +-40 rows), longitudinal 1 normal /
   2 braking (mean speed over the next <= 50 rows / the past <= 30 rows < 0.8).
-- ``features.neighbour_grid``: 39 neighbour vehicle ids (:data:`schemas.splits.GRID_COLUMNS`), 0 = empty.
+- ``features.neighbour_grid``: 39 neighbour vehicle ids (:data:`GRID_COLUMNS`), 0 = empty.
   Every non-zero id is a vehicle present in the same dataset and frame.
 """
 
@@ -13,8 +13,17 @@ import numpy as np
 import pandera.polars as pa
 import polars as pl
 
-from schemas.splits import GRID_COLUMNS, grid_ids_non_negative
 from schemas.staging import RowKeyed
+
+GRID_COLUMNS = [f"grid_{i:02d}" for i in range(39)]
+"""Neighbour vehicle ids, 0 = empty. Index i = lane * 13 + cell: lane 0 left, 1 same, 2 right;
+cell 0 = 90 ft behind ... 6 = alongside ... 12 = 90 ft ahead (cells of 15 ft)."""
+
+
+def grid_ids_non_negative(lf: pl.LazyFrame) -> pl.LazyFrame:
+    """Per row: every grid id is 0 (empty) or a vehicle id. One pass over the 39 columns, where per-column
+    checks would make 39."""
+    return lf.select(pl.min_horizontal(GRID_COLUMNS) >= 0)
 
 
 class ManeuverLabels(RowKeyed):

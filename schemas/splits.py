@@ -24,9 +24,11 @@ Gathering by offset arithmetic: the track row of (d, v, t) is ``row_start + (t -
 
 from __future__ import annotations
 
-GRID_COLUMNS = [f"grid_{i:02d}" for i in range(39)]
-"""Neighbour vehicle ids, 0 = empty. Index i = lane * 13 + cell: lane 0 left, 1 same, 2 right;
-cell 0 = 90 ft behind ... 6 = alongside ... 12 = 90 ft ahead (cells of 15 ft)."""
+import pandera.polars as pa
+import polars as pl
+
+from schemas.features import GRID_COLUMNS, grid_ids_non_negative  # GRID_COLUMNS: part of the published layout
+from schemas.staging import RowKeyed
 
 SAMPLE_COLUMNS: dict[str, str] = {
     "dataset_id": "Int8",
@@ -58,18 +60,8 @@ VEHICLE_COLUMNS: dict[str, str] = {
 
 
 # -- Pandera models ------------------------------------------------------------------------------------------
-import pandera.polars as pa  # noqa: E402
-import polars as pl  # noqa: E402
-
-from schemas.staging import RowKeyed  # noqa: E402
 
 SPLIT_NAMES = ["train", "val", "test"]
-
-
-def grid_ids_non_negative(lf: pl.LazyFrame) -> pl.LazyFrame:
-    """Per row: every grid id is 0 (empty) or a vehicle id. One pass over the 39 columns, where per-column
-    checks would make 39."""
-    return lf.select(pl.min_horizontal(GRID_COLUMNS) >= 0)
 
 
 def _one_split_per_vehicle(lf: pl.LazyFrame) -> pl.LazyFrame:

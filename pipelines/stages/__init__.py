@@ -1,7 +1,11 @@
 """The feature stages of ngsim-etl after ingestion, in run order (raw -> staging -> features -> splits).
 
-Each stage reads tables from, and writes its table into, the DuckDB file at ``db_path`` (a private build copy,
-see :mod:`schemas.warehouse`); it validates its output with its Pandera schema and returns a StageReport.
+One module per table, named ``s<run order>_<schema>_<table>.py``, so ``ls`` tells the order. Each stage reads
+tables from, and writes its table into, the DuckDB file at ``db_path`` (a private build copy, see
+:mod:`schemas.warehouse`); it validates its output with its Pandera schema and returns a StageReport.
+
+A stage declares what it is: its table, the tables it reads, its SQL files and its module. What versions it
+(its step key) is derived from these: the module's import closure and the SQL files (:mod:`pipelines.versions`).
 """
 
 from __future__ import annotations
@@ -12,6 +16,13 @@ from pathlib import Path
 
 from pipelines.config import EtlConfig
 from pipelines.report import StageReport
+from pipelines.stages import (
+    s1_staging_trajectories,
+    s2_features_maneuvers,
+    s3_features_neighbour_grid,
+    s4_splits_vehicles,
+    s5_splits_sample_rows,
+)
 
 
 @dataclass(frozen=True)
@@ -21,34 +32,22 @@ class Stage:
     table: str
     """The table it writes, schema-qualified."""
     run: Callable[[Path, EtlConfig], StageReport]
-    code: tuple[str, ...]
-    """Repository-relative paths of the SQL and Python files whose content versions the stage."""
     inputs: tuple[str, ...]
     """Tables it reads."""
+    sql: tuple[str, ...]
+    """Its SQL files, as ``sql/<name>.sql`` names (``staging/trajectories``)."""
+    module: str
+    """Its module; its import closure versions the stage together with the SQL files."""
 
 
-def _stages() -> list[Stage]:
-    from pipelines.stages import grid, maneuvers, samples, split, staging
-
-    common = ("pipelines/stages/common.py", "pipelines/stages/protocols.py")
-    return [
-        Stage("staging", staging.TABLE, staging.run,
-              ("sql/staging_trajectories.sql", "pipelines/stages/staging.py", "schemas/staging.py", *common),
-              ("raw.trajectories",)),
-        Stage("maneuvers", maneuvers.TABLE, maneuvers.run,
-              ("pipelines/stages/maneuvers.py", "schemas/features.py", *common),
-              ("staging.trajectories",)),
-        Stage("neighbour grid", grid.TABLE, grid.run,
-              ("pipelines/stages/grid.py", "schemas/features.py", *common),
-              ("staging.trajectories",)),
-        Stage("split", split.TABLE, split.run,
-              ("sql/splits_vehicles.sql", "pipelines/stages/split.py", "schemas/splits.py", *common),
-              ("staging.trajectories",)),
-        Stage("samples", samples.TABLE, samples.run,
-              ("sql/splits_sample_rows.sql", "sql/splits_samples.sql", "pipelines/stages/samples.py",
-               "schemas/splits.py", *common),
-              ("staging.trajectories", "splits.vehicles", "features.maneuvers", "features.neighbour_grid")),
-    ]
+def _stage(name: str, module) -> Stage:
+    return Stage(name, module.TABLE, module.run, module.INPUTS, module.SQL, module.__name__)
 
 
-STAGES: list[Stage] = _stages()
+STAGES: list[Stage] = [
+    _stage("staging", s1_staging_trajectories),
+    _stage("maneuvers", s2_features_maneuvers),
+    _stage("neighbour grid", s3_features_neighbour_grid),
+    _stage("split", s4_splits_vehicles),
+    _stage("samples", s5_splits_sample_rows),
+]

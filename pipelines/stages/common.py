@@ -12,8 +12,9 @@ import duckdb
 import polars as pl
 from pandera.errors import SchemaError, SchemaErrors
 
-REPO = Path(__file__).resolve().parents[2]
-SQL_DIR = REPO / "sql"
+from pipelines.versions import REPO_ROOT
+
+SQL_DIR = REPO_ROOT / "sql"
 
 
 class StageError(RuntimeError):
@@ -21,7 +22,8 @@ class StageError(RuntimeError):
 
 
 def sql_text(name: str) -> str:
-    """The body of ``sql/<name>.sql`` (a single SELECT, a chain of CTEs)."""
+    """The text of ``sql/<name>.sql``, ``name`` being ``<schema>/<table>`` (a SELECT, often a chain of CTEs,
+    or the DDL of the table): the one loader of every SQL file."""
     return (SQL_DIR / f"{name}.sql").read_text()
 
 

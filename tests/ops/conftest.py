@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from pipelines.config import EtlConfig
+from pipelines.etl import run_sequence
 from tests.ops.helpers import REPO, SIM_MINUTES, VENV_BIN, stop, wait_for
 
 VEHICLE_STRIDE = 3
@@ -43,27 +45,20 @@ def raw_dir(request, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def freeze():
-    with pytest.MonkeyPatch.context() as mp:
-        yield mp
+def code_root(tmp_path_factory) -> Path:
+    """A snapshot of the code that versions the steps (pipelines/, schemas/, sql/), taken once: the step keys
+    of this session's runs are derived from it, so a tree that others edit meanwhile does not change them."""
+    root = tmp_path_factory.mktemp("code")
+    for folder in ("pipelines", "schemas", "sql"):
+        shutil.copytree(REPO / folder, root / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    return root
 
 
 @pytest.fixture(scope="session")
-def clean_warehouse(raw_dir, tmp_path_factory, freeze) -> Path:
-    """A warehouse built by the plain runner from ``raw_dir``: the reference every other build must equal.
-
-    For this session, in this process, the code hash of each file set is taken once: the step keys assume the
-    code does not change under a run, which holds in CI but not in a tree that others edit meanwhile.
-    """
-    import functools
-
-    from pipelines import etl
-    from pipelines.etl import run_etl
-
-    freeze.setattr(etl, "code_hash", functools.cache(etl.code_hash))
-
+def clean_warehouse(raw_dir, tmp_path_factory, code_root) -> Path:
+    """A warehouse built by the plain runner from ``raw_dir``: the reference every other build must equal."""
     wh = tmp_path_factory.mktemp("clean") / "warehouse"
-    run_etl(raw_dir, wh)
+    run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)
     return wh
 
 

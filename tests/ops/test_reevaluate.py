@@ -8,7 +8,7 @@ from datetime import datetime
 
 import pytest
 
-from pipelines.flows import RMSE_TOLERANCE_M, judge, reevaluate
+from pipelines.orchestration.eval_flow import RMSE_TOLERANCE_M, judge, reevaluate
 from schemas.warehouse import Warehouse
 
 

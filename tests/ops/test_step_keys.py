@@ -4,49 +4,53 @@ warehouse (so a deleted warehouse or split folder is rebuilt, never wrongly skip
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import pytest
 
-from pipelines import etl
 from pipelines.config import EtlConfig
-from pipelines.etl import EtlBusy, run_sequence
+from pipelines.etl import INGEST, PUBLISH, EtlBusy, run_sequence, step_code, step_keys
 from pipelines.stages import STAGES
 from schemas.warehouse import Warehouse
-from tests.ops.helpers import split_contents, table_contents
+from tests.ops.helpers import REPO, split_contents, table_contents
 
-ALL_STEPS = ["ingest", *(s.name for s in STAGES), "publish splits"]
+ALL_STEPS = [INGEST, *(s.name for s in STAGES), PUBLISH]
 
 
-def test_rerun_of_an_unchanged_warehouse_skips_every_step_and_changes_nothing(clean_warehouse, raw_dir, tmp_path):
+def test_rerun_of_an_unchanged_warehouse_skips_every_step_and_changes_nothing(clean_warehouse, raw_dir, tmp_path, code_root):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
-    result = run_sequence(raw_dir, wh, EtlConfig())
+    result = run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)
     assert result.skipped == ALL_STEPS
     assert table_contents(wh / "ngsim.duckdb", True) == table_contents(clean_warehouse / "ngsim.duckdb", True)
     assert Warehouse(wh).splits_manifest()["data_version"] == Warehouse(clean_warehouse).splits_manifest()["data_version"]
 
 
-def test_a_deleted_database_is_rebuilt_not_skipped(clean_warehouse, raw_dir, tmp_path):
+def test_a_deleted_database_is_rebuilt_not_skipped(clean_warehouse, raw_dir, tmp_path, code_root):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
     (wh / "ngsim.duckdb").unlink()
-    result = run_sequence(raw_dir, wh, EtlConfig())
+    result = run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)
     assert result.skipped == []
     assert table_contents(wh / "ngsim.duckdb") == table_contents(clean_warehouse / "ngsim.duckdb")
 
 
-def test_a_deleted_split_folder_is_published_again(clean_warehouse, raw_dir, tmp_path):
+def test_a_deleted_split_folder_is_published_again(clean_warehouse, raw_dir, tmp_path, code_root):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
     shutil.rmtree(wh / "splits")
-    result = run_sequence(raw_dir, wh, EtlConfig())
+    result = run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)
     assert result.skipped == ALL_STEPS[:-1]
     assert split_contents(wh) == split_contents(clean_warehouse)
 
 
-def test_changed_stage_code_reruns_that_stage_and_every_later_one(clean_warehouse, raw_dir, tmp_path, monkeypatch):
+def _edit(path: Path) -> None:
+    """A change to a code file that changes no behaviour: one comment line more."""
+    path.write_text(path.read_text() + ("\n-- edited\n" if path.suffix == ".sql" else "\n# edited\n"))
+
+
+def test_changed_stage_code_reruns_that_stage_and_every_later_one(clean_warehouse, raw_dir, tmp_path, code_root):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
-    changed = STAGES[2]
-    real = etl.code_hash
-    monkeypatch.setattr(etl, "code_hash", lambda paths: "edited" + real(paths) if paths == changed.code else real(paths))
-    result = run_sequence(raw_dir, wh, EtlConfig())
+    edited = shutil.copytree(code_root, tmp_path / "code")
+    _edit(edited / "pipelines" / "stages" / "s3_features_neighbour_grid.py")
+    result = run_sequence(raw_dir, wh, EtlConfig(), code_root=edited)
     assert result.skipped == ALL_STEPS[:3]
     rebuilt = table_contents(wh / "ngsim.duckdb", with_keys=True)
     clean = table_contents(clean_warehouse / "ngsim.duckdb", with_keys=True)
@@ -55,15 +59,46 @@ def test_changed_stage_code_reruns_that_stage_and_every_later_one(clean_warehous
     new_keys = {row[0]: row[1] for row in rebuilt["meta.step_keys"]}
     old_keys = {row[0]: row[1] for row in clean["meta.step_keys"]}
     assert [s for s in ALL_STEPS if new_keys[s] == old_keys[s]] == ALL_STEPS[:3]
+    assert Warehouse(wh).splits_manifest()["data_version"] != Warehouse(clean_warehouse).splits_manifest()["data_version"]
 
 
-def test_a_changed_raw_file_reruns_everything_but_parses_only_that_file(clean_warehouse, raw_dir, tmp_path):
+def test_every_code_file_of_a_step_reruns_it_and_every_later_one(tmp_path):
+    """Each file a step's key is derived from (its module, what that imports from the project, its SQL; the
+    parser for ingest) is edited in a copy of the code, one at a time: the keys of that step and of every
+    later one change, and no earlier one does."""
+    root = tmp_path / "code"
+    for folder in ("pipelines", "schemas", "sql"):
+        shutil.copytree(REPO / folder, root / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    inputs = [["trajectories-0750am-0805am.txt", "0" * 64]]
+    base = step_keys(inputs, EtlConfig(), root)
+    assert list(base) == ALL_STEPS
+    code = step_code(root)
+    rel = {name: {str(p.relative_to(root)) for p in files} for name, files in code.items()}
+    # the files the issue named as missing from hand-kept lists are derived now
+    assert {"pipelines/ingest.py", "pipelines/layouts.py", "schemas/raw.py"} <= rel[INGEST]
+    for stage in STAGES:
+        assert stage.module.replace(".", "/") + ".py" in rel[stage.name]
+        assert {f"sql/{s}.sql" for s in stage.sql} <= rel[stage.name]
+    every_sql = {str(p.relative_to(root)) for p in (root / "sql").rglob("*.sql")}
+    assert every_sql - {"sql/meta/step_keys.sql"} <= set().union(*rel.values())
+    for path in sorted({p for files in code.values() for p in files}):
+        first = next(i for i, name in enumerate(ALL_STEPS) if path in code[name])
+        original = path.read_text()
+        _edit(path)
+        keys = step_keys(inputs, EtlConfig(), root)
+        path.write_text(original)
+        changed = [name for name in ALL_STEPS if keys[name] != base[name]]
+        assert changed == ALL_STEPS[first:], path.relative_to(root)
+    assert step_keys(inputs, EtlConfig(), root) == base
+
+
+def test_a_changed_raw_file_reruns_everything_but_parses_only_that_file(clean_warehouse, raw_dir, tmp_path, code_root):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
     raw = shutil.copytree(raw_dir, tmp_path / "raw")
     victim = sorted(raw.iterdir())[0]
     lines = victim.read_text().splitlines(keepends=True)
     victim.write_text("".join(lines[: len(lines) // 2]))
-    result = run_sequence(raw, wh, EtlConfig())
+    result = run_sequence(raw, wh, EtlConfig(), code_root=code_root)
     assert result.skipped == []
     ingest = {r.stage: r for r in result.steps[0].reports}
     assert ingest[f"ingest:{victim.name}"].rows_in == len(lines) // 2
@@ -71,8 +106,8 @@ def test_a_changed_raw_file_reruns_everything_but_parses_only_that_file(clean_wa
     assert sorted(unchanged) == sorted(f"ingest:{p.name}" for p in raw.iterdir() if p != victim)
 
 
-def test_a_second_writer_is_told_another_etl_run_is_in_progress(clean_warehouse, raw_dir, tmp_path):
+def test_a_second_writer_is_told_another_etl_run_is_in_progress(clean_warehouse, raw_dir, tmp_path, code_root):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
     with Warehouse(wh).lock("ngsim.duckdb", wait=False):
         with pytest.raises(EtlBusy, match="another ETL run is in progress"):
-            run_sequence(raw_dir, wh, EtlConfig())
+            run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)

@@ -41,8 +41,9 @@ def raw_frame(rows: pl.DataFrame) -> pl.DataFrame:
     return pl.DataFrame(out)
 
 
-def write_raw(db_path: Path, rows: pl.DataFrame) -> Path:
-    """A fresh warehouse DuckDB file at ``db_path`` whose raw.trajectories holds ``rows`` (completed)."""
+def write_raw(db_path: Path, rows: pl.DataFrame, layout: str = "fhwa-txt") -> Path:
+    """A fresh warehouse DuckDB file at ``db_path`` whose raw.trajectories holds ``rows`` (completed), every
+    file logged in raw.ingest_log as of ``layout``."""
     create_database(db_path)
     raw = raw_frame(rows)
     cols = ", ".join(f"{c} {t}" for c, t in RAW_COLUMNS.items())
@@ -63,7 +64,7 @@ def write_raw(db_path: Path, rows: pl.DataFrame) -> Path:
             )
         )
         con.register("digests", digests)
-        con.execute("create table raw.ingest_log as select source_file, sha256 from digests")
+        con.execute("create table raw.ingest_log as select source_file, sha256, ? as layout from digests", [layout])
     finally:
         con.close()
     return db_path

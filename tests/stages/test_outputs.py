@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -11,12 +12,19 @@ import scipy.io
 
 from pipelines.config import EtlConfig
 from pipelines.export_mat import export_mat_command
-from pipelines.outputs import publish_outputs
+from pipelines.etl import PUBLISH, step_keys
+from pipelines.publish import publish_outputs
 from pipelines.stages import STAGES
 from schemas.splits import SAMPLE_COLUMNS, TRACK_COLUMNS, VEHICLE_COLUMNS
 from schemas.warehouse import Warehouse
 from tests.stages.rawdb import write_raw
 from tests.stages.scenarios import random_traffic
+
+
+def _version(rows) -> str:
+    """The data version the ETL would give these rows (their digest standing in for the file's sha256)."""
+    digest = hashlib.sha256(rows.write_csv().encode()).hexdigest()
+    return step_keys([["rows.txt", digest]], EtlConfig())[PUBLISH][:16]
 
 
 def _build(root, rows) -> Warehouse:
@@ -26,7 +34,7 @@ def _build(root, rows) -> Warehouse:
         write_raw(db, rows)
         for stage in STAGES:
             stage.run(db, EtlConfig())
-        publish_outputs(db, wh, EtlConfig())
+        publish_outputs(db, wh, EtlConfig(), _version(rows))
     return wh
 
 
@@ -80,25 +88,14 @@ def test_rerun_gives_equal_tables_and_version(published, tmp_path):
 
 
 def test_data_version_follows_input_digests_and_options(published):
-    import duckdb
-
-    from pipelines.outputs import data_version
-
-    wh, _ = published
-    con = duckdb.connect()
-    try:
-        con.execute(f"attach '{wh.db_path}' as w (read_only)")
-        con.execute("create schema raw")
-        con.execute("create table raw.ingest_log as select source_file, sha256 from w.raw.ingest_log")
-        con.execute("detach w")
-        base = data_version(con, EtlConfig())
-        assert base == wh.current_splits().name
-        assert data_version(con, EtlConfig(max_reject_fraction=0.5)) != base
-        con.execute("update raw.ingest_log set sha256 = repeat('0', 64) where source_file = "
-                    "(select min(source_file) from raw.ingest_log)")
-        assert data_version(con, EtlConfig()) != base
-    finally:
-        con.close()
+    wh, rows = published
+    assert wh.current_splits().name == _version(rows)
+    inputs = [["a.txt", "0" * 64], ["b.txt", "1" * 64]]
+    base = step_keys(inputs, EtlConfig())[PUBLISH]
+    assert step_keys(inputs, EtlConfig())[PUBLISH] == base
+    assert step_keys(inputs, EtlConfig(max_reject_fraction=0.5))[PUBLISH] != base
+    assert step_keys([inputs[0], ["b.txt", "2" * 64]], EtlConfig())[PUBLISH] != base
+    assert step_keys([inputs[0], ["c.txt", "1" * 64]], EtlConfig())[PUBLISH] != base
 
 
 def test_export_mat_loads_like_the_reference(published, tmp_path):

@@ -7,6 +7,7 @@ import polars as pl
 import pytest
 
 from pipelines.config import EtlConfig
+from pipelines.stages import s2_features_maneuvers, s4_splits_vehicles
 from pipelines.stages.common import StageError, validate
 from schemas.features import ManeuverLabels, NeighbourGrid
 from schemas.splits import SplitSamples, VehicleSplit, vehicles_in_one_split
@@ -92,23 +93,21 @@ def test_uncapped_us101_lane_rejected(tables):
 
 def test_stage_output_whole_or_not_at_all(tmp_path, monkeypatch):
     """A stage whose output fails its schema leaves the previous table in place."""
-    from pipelines.stages import maneuvers
-
     db = tmp_path / "w.duckdb"
     run_stages(db, random_traffic(4))
     con = duckdb.connect(str(db), read_only=True)
     before = con.sql("select * from features.maneuvers order by dataset_id, line_number").pl()
     con.close()
-    real = maneuvers.label
+    real = s2_features_maneuvers.label
 
     def broken(*args):
         lat, lon = real(*args)
         lat[3] = 4
         return lat, lon
 
-    monkeypatch.setattr(maneuvers, "label", broken)
+    monkeypatch.setattr(s2_features_maneuvers, "label", broken)
     with pytest.raises(StageError, match="features.maneuvers"):
-        maneuvers.run(db, EtlConfig())
+        s2_features_maneuvers.run(db, EtlConfig())
     con = duckdb.connect(str(db), read_only=True)
     after = con.sql("select * from features.maneuvers order by dataset_id, line_number").pl()
     con.close()
@@ -116,12 +115,10 @@ def test_stage_output_whole_or_not_at_all(tmp_path, monkeypatch):
 
 
 def test_unknown_protocol_is_a_clear_error(tmp_path):
-    from pipelines.stages import split
-
     db = tmp_path / "w.duckdb"
     run_stages(db, random_traffic(5))
     with pytest.raises(ValueError, match="'pip-5s' is not a known sample protocol"):
-        split.run(db, EtlConfig(protocol="pip-5s"))
+        s4_splits_vehicles.run(db, EtlConfig(protocol="pip-5s"))
 
 
 def test_duplicated_row_key_rejected(tables):

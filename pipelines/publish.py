@@ -1,14 +1,14 @@
 """The published splits: per split samples / tracks / vehicles Parquet files and a manifest (layout in
 :mod:`schemas.splits`), written under the warehouse's build folder, validated, then published atomically.
 
-``data_version`` is a SHA-256 of the raw files' sha256 (raw.ingest_log), the content of every stage's code
-files and of this output code, and the ETL options: identical input and code give an identical version.
+``data_version`` is the publish step's key (:func:`pipelines.etl.step_keys`): a SHA-256 chained over the raw
+files' names and sha256, the code of every step (import closures and SQL files) and the ETL options, so
+identical input and code give an identical version and any change gives a new one.
 Parquet content is deterministic (explicit sort orders); only ``manifest.json``'s ``created_utc`` varies.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -21,30 +21,14 @@ import pyarrow.parquet as pq
 
 from pipelines.config import EtlConfig
 from pipelines.report import StageReport
-from pipelines.stages.common import StageError, Timer, connect, read_in_order, require_table, validate
+from pipelines.stages.common import StageError, Timer, connect, read_in_order, require_table, sql_text, validate
 from schemas.splits import (
-    SAMPLE_COLUMNS, TRACK_COLUMNS, VEHICLE_COLUMNS, SplitSamples, SplitTrack, SplitVehicle,
+    SAMPLE_COLUMNS, TRACK_COLUMNS, VEHICLE_COLUMNS, SplitSamples, SplitTrack, SplitVehicle, vehicles_in_one_split,
 )
 from schemas.warehouse import SPLITS, Warehouse
 
-REPO = Path(__file__).resolve().parents[1]
-OUTPUT_CODE = ("pipelines/outputs.py", "schemas/splits.py")
-
-
-def data_version(con: duckdb.DuckDBPyConnection, config: EtlConfig) -> str:
-    """Hash of the input files' sha256, the stage and output code, and the options."""
-    from pipelines.stages import STAGES
-
-    require_table(con, "raw.ingest_log", "publish")
-    files = con.execute("select source_file, sha256 from raw.ingest_log order by source_file").fetchall()
-    h = hashlib.sha256()
-    h.update(json.dumps(files).encode())
-    code = sorted({p for s in STAGES for p in s.code} | set(OUTPUT_CODE))
-    for rel in code:
-        h.update(rel.encode())
-        h.update(hashlib.sha256((REPO / rel).read_bytes()).digest())
-    h.update(json.dumps(config.as_dict(), sort_keys=True).encode())
-    return h.hexdigest()[:16]
+PUBLISH_SQL = ("splits/tracks",)
+"""The SQL the publisher runs: the splits.tracks view left for SQL inspection."""
 
 
 def _samples_of(con: duckdb.DuckDBPyConnection, dataset: int) -> pl.DataFrame:
@@ -135,8 +119,8 @@ def _vehicle_offsets(tracks: pl.DataFrame) -> pl.DataFrame:
 ROW_GROUP_ROWS = 1 << 20
 
 
-def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig) -> list[StageReport]:
-    """Writes, validates and publishes ``splits/<data_version>/``; also leaves splits.tracks (a view) in the
+def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, version: str) -> list[StageReport]:
+    """Writes, validates and publishes ``splits/<version>/`` (``version``: the data version); also leaves splits.tracks (a view) in the
     DuckDB file for SQL inspection. Returns its report (samples, track rows and vehicles per split).
 
     One dataset at a time: its samples and tracks are read, validated and appended to the three splits'
@@ -145,7 +129,6 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig) -> l
     with connect(db_path) as con:
         for table in ("splits.samples", "splits.sample_rows", "splits.vehicles", "staging.trajectories"):
             require_table(con, table, "publish")
-        version = data_version(con, config)
         staged = warehouse.build_dir / f"splits-{version}"
         if staged.exists():
             shutil.rmtree(staged)
@@ -218,11 +201,7 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig) -> l
             raise
         finally:
             writer.shutdown(wait=True)
-        con.execute(
-            "create or replace view splits.tracks as select v.split, "
-            + ", ".join(f"s.{c}" for c in TRACK_COLUMNS)
-            + ", s.line_number from staging.trajectories as s join splits.vehicles as v using (dataset_id, vehicle_id)"
-        )
+        con.execute(f"create or replace view splits.tracks as {sql_text(PUBLISH_SQL[0])}")
     warehouse.publish_splits(staged, version)
     written = sum(f.rows for f in samples.values())
     return [StageReport("publish splits", f"splits/{version}", written, written, {}, notes, timer.seconds)]
@@ -249,8 +228,6 @@ def _check_samples_have_tracks(con: duckdb.DuckDBPyConnection, folder: Path) -> 
 
 
 def _check_disjoint(vehicle_keys: dict[str, pl.DataFrame]) -> None:
-    from schemas.splits import vehicles_in_one_split
-
     shared = vehicles_in_one_split(vehicle_keys)
     if shared.height:
         raise StageError(f"vehicles in more than one split: {shared.head(5).rows()}")

@@ -1,4 +1,4 @@
-"""Stage 1, staging.trajectories: the reference's columns of every distinct raw row (sql/staging_trajectories.sql)."""
+"""Stage 1, staging.trajectories: the reference's columns of every distinct raw row (sql/staging/trajectories.sql)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ from pipelines.stages.common import (
 from schemas.staging import StagedTrajectory
 
 TABLE = "staging.trajectories"
-SQL = "staging_trajectories"
+INPUTS = ("raw.trajectories", "raw.ingest_log")
+SQL = ("staging/trajectories",)
 MIN_TRACK_ROWS = 31
 """preprocess_data.m L206-238 reads tracks{k,id}(1,31): a vehicle with fewer rows can never be a sample."""
 
@@ -22,10 +23,11 @@ MIN_TRACK_ROWS = 31
 def run(db_path: Path, config: EtlConfig) -> StageReport:
     timer = Timer()
     with connect(db_path) as con:
-        require_table(con, "raw.trajectories", "staging")
+        for table in INPUTS:
+            require_table(con, table, "staging")
         _check_one_file_per_dataset(con)
         rows_in = count(con, "raw.trajectories")
-        frame = build_validated_table(con, TABLE, sql_text(SQL), StagedTrajectory)
+        frame = build_validated_table(con, TABLE, sql_text(SQL[0]), StagedTrajectory)
     rows_out = frame.height
     frame = in_order(frame)  # the run count below needs the table's order
     short = frame.filter((pl.col("row_pos") == 0) & (pl.col("vehicle_rows") < MIN_TRACK_ROWS))

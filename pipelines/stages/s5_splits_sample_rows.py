@@ -1,5 +1,5 @@
-"""Stage 5, splits.sample_rows: the eligible rows of every split (sql/splits_sample_rows.sql), and the view
-splits.samples that gives them the 47 reference columns (sql/splits_samples.sql)."""
+"""Stage 5, splits.sample_rows: the eligible rows of every split (sql/splits/sample_rows.sql), and the view
+splits.samples that gives them the 47 reference columns (sql/splits/samples.sql)."""
 
 from __future__ import annotations
 
@@ -15,17 +15,19 @@ from schemas.splits import SampleRows
 
 TABLE = "splits.sample_rows"
 VIEW = "splits.samples"
+INPUTS = ("staging.trajectories", "splits.vehicles", "features.maneuvers", "features.neighbour_grid")
+SQL = ("splits/sample_rows", "splits/samples")
 
 
 def run(db_path: Path, config: EtlConfig) -> StageReport:
     timer = Timer()
     protocol = protocol_of(config)
     with connect(db_path) as con:
-        for table in ("staging.trajectories", "splits.vehicles", "features.maneuvers", "features.neighbour_grid"):
+        for table in INPUTS:
             require_table(con, table, "samples")
-        frame = build_validated_table(con, TABLE, sql_text("splits_sample_rows"), SampleRows,
+        frame = build_validated_table(con, TABLE, sql_text(SQL[0]), SampleRows,
                                       {"min_future_frames": protocol.min_future_frames},
-                                      then=lambda c: replace_view(c, VIEW, sql_text("splits_samples")))
+                                      then=lambda c: replace_view(c, VIEW, sql_text(SQL[1])))
         rows_in = count(con, "staging.trajectories")
         per = con.execute(
             f"select split, dataset_id, count(*) from {TABLE} group by all order by all"

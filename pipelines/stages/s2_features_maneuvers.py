@@ -23,6 +23,8 @@ from pipelines.stages.common import Timer, connect, read_in_order, replace_table
 from schemas.features import ManeuverLabels
 
 TABLE = "features.maneuvers"
+INPUTS = ("staging.trajectories",)
+SQL: tuple[str, ...] = ()
 LATERAL_WINDOW_ROWS = 40  # +-4 s at 10 Hz
 HISTORY_WINDOW_ROWS = 30  # 3 s
 FUTURE_WINDOW_ROWS = 50  # 5 s
@@ -65,7 +67,7 @@ def label(row_pos: np.ndarray, vehicle_rows: np.ndarray, frame: np.ndarray, lane
 def run(db_path: Path, config: EtlConfig) -> StageReport:
     timer = Timer()
     with connect(db_path) as con:
-        require_table(con, "staging.trajectories", "maneuvers")
+        require_table(con, INPUTS[0], "maneuvers")
         staged = read_in_order(con, "staging.trajectories", [
             "dataset_id", "vehicle_id", "frame_id", "line_number", "row_pos", "vehicle_rows", "lane_id", "local_y"])
         lateral, longitudinal = label(

@@ -25,9 +25,11 @@ from pipelines.config import EtlConfig
 from pipelines.report import StageReport
 from pipelines.stages.common import Timer, connect, read_in_order, require_table, validate
 from schemas.features import NeighbourGrid
-from schemas.splits import GRID_COLUMNS
+from schemas.features import GRID_COLUMNS
 
 TABLE = "features.neighbour_grid"
+INPUTS = ("staging.trajectories",)
+SQL: tuple[str, ...] = ()
 CELLS = 13
 CELL_FT = np.float32(15.0)
 REACH_FT = np.float32(90.0)
@@ -108,7 +110,7 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
     timer = Timer()
     filled = 0
     with connect(db_path) as con:
-        require_table(con, "staging.trajectories", "neighbour grid")
+        require_table(con, INPUTS[0], "neighbour grid")
         staged = read_in_order(con, "staging.trajectories", [
             "dataset_id", "vehicle_id", "frame_id", "line_number", "last_line_number", "lane_id", "local_y"])
         n = staged.height

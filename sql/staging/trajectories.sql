@@ -5,10 +5,26 @@
 -- Deviation (documented): exact duplicate raw rows (all source columns equal within a dataset) collapse to one;
 -- the reference keeps both copies. line_number / last_line_number keep the first and last physical line of the
 -- copies, so both "file order" and "the copy the reference visits last" stay known.
+-- File order is the order of the FHWA file, the one the reference visits (it decides which of two vehicles in one
+-- grid cell is kept): for an FHWA file its physical line; for the data.transportation.gov combined CSV, which is
+-- unsorted (SOURCES.md), the line the row has in the FHWA file of its period, i.e. its rank by (Vehicle_ID,
+-- Frame_ID), CSV line breaking ties. So the CSV gives the FHWA files' grid whatever its own row order.
 
-with raw_rows as (
-    select dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id, line_number
+with combined_csv_files as (
+    select source_file from raw.ingest_log where layout = 'datagov-csv'
+),
+
+raw_rows as (
+    select dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id, line_number, line_number as source_line
     from raw.trajectories
+    anti join combined_csv_files using (source_file)
+    union all
+    select
+        dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id,
+        row_number() over (partition by dataset_id order by vehicle_id, frame_id, line_number) as line_number,
+        line_number as source_line
+    from raw.trajectories
+    semi join combined_csv_files using (source_file)
 ),
 
 frame_neighbours as (
@@ -34,15 +50,16 @@ single_rows as (
 
 collapsed_rows as (
     select
-        dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id,
-        min(line_number) as line_number,
-        max(line_number) as last_line_number,
+        r.dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id,
+        min(file_line) as line_number,
+        max(file_line) as last_line_number,
         count(*) as copies
-    from raw.trajectories
-    semi join (select dataset_id, line_number from frame_neighbours where shares_frame) using (dataset_id, line_number)
+    from raw.trajectories as r
+    join (select dataset_id, source_line, line_number as file_line from frame_neighbours where shares_frame) as n
+        on r.dataset_id = n.dataset_id and r.line_number = n.source_line
     -- every source column: only rows equal in all of them are duplicates
     group by
-        dataset_id, vehicle_id, frame_id, total_frames, global_time, local_x, local_y, global_x, global_y,
+        r.dataset_id, vehicle_id, frame_id, total_frames, global_time, local_x, local_y, global_x, global_y,
         v_length, v_width, v_class, v_vel, v_acc, lane_id, o_zone, d_zone, int_id, section_id, direction,
         movement, preceding, following, space_headway, time_headway
 ),

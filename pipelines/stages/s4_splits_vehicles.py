@@ -1,4 +1,4 @@
-"""Stage 4, splits.vehicles: train / val / test per dataset on the vehicle-id thresholds (sql/splits_vehicles.sql)."""
+"""Stage 4, splits.vehicles: train / val / test per dataset on the vehicle-id thresholds (sql/splits/vehicles.sql)."""
 
 from __future__ import annotations
 
@@ -11,14 +11,16 @@ from pipelines.stages.protocols import protocol_of
 from schemas.splits import VehicleSplit
 
 TABLE = "splits.vehicles"
+INPUTS = ("staging.trajectories",)
+SQL = ("splits/vehicles",)
 
 
 def run(db_path: Path, config: EtlConfig) -> StageReport:
     timer = Timer()
     protocol = protocol_of(config)
     with connect(db_path) as con:
-        require_table(con, "staging.trajectories", "split")
-        frame = build_validated_table(con, TABLE, sql_text("splits_vehicles"), VehicleSplit,
+        require_table(con, INPUTS[0], "split")
+        frame = build_validated_table(con, TABLE, sql_text(SQL[0]), VehicleSplit,
                                       {"history_rows": protocol.history_rows})
         rows_in = count(con, "staging.trajectories")
         by_split = dict(con.execute(f"select split, count(*) from {TABLE} group by split").fetchall())

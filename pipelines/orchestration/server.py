@@ -1,0 +1,227 @@
+"""Which Prefect API a command uses, and the warehouse-local server started when none is configured.
+
+The user's Prefect configuration comes first: ``PREFECT_API_URL`` in the environment or in the active Prefect
+profile (``prefect config set``, ``prefect cloud login``), read by Prefect's own settings loader. Only when none
+is configured does a command look for the server of a running ``ngsim serve`` for the same warehouse, and
+failing that start a local server (127.0.0.1, a free port, SQLite under ``<warehouse>/.prefect``), saying so
+while it starts, and stop it on exit. Not Prefect's ephemeral mode: its task-runner worker processes would each
+start one more temporary server.
+
+A server that is slow to start is waited for, not given up on: the health check is retried with a growing
+pause (0.25 s doubling to 5 s), a line says what is awaited every 15 s, and the limit is long and stated
+(``NGSIM_PREFECT_START_TIMEOUT_S``, default 600 s; a Prefect server takes 13-36 s on an idle 2-core machine and
+minutes under heavy load).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from prefect.events.worker import EventsWorker
+from prefect.logging.handlers import APILogWorker
+from prefect.settings import PREFECT_API_URL, Settings, temporary_settings
+
+from schemas.warehouse import WarehouseError
+
+SERVE_URL_FILE = "ngsim-serve.url"
+"""Written into ``<warehouse>/.prefect`` by `ngsim serve` while its local server runs, so `ngsim etl` uses it."""
+START_TIMEOUT_ENV = "NGSIM_PREFECT_START_TIMEOUT_S"
+START_TIMEOUT_S = 600.0
+"""How long a starting local server is waited for (override: NGSIM_PREFECT_START_TIMEOUT_S)."""
+CONFIGURED_TIMEOUT_S = 60.0
+"""How long a configured server that does not answer is retried before the command gives up."""
+PROGRESS_EVERY_S = 15.0
+
+
+def local_home(warehouse_dir: Path) -> Path:
+    """Where a warehouse-local server keeps its SQLite database and log."""
+    return Path(warehouse_dir).resolve() / ".prefect"
+
+
+def configured_api_url() -> str | None:
+    """PREFECT_API_URL from the environment or the active Prefect profile (None when neither sets one)."""
+    return Settings().api.url or None
+
+
+def api_healthy(url: str, timeout: float = 3.0) -> bool:
+    try:
+        with urllib.request.urlopen(url.rstrip("/") + "/health", timeout=timeout) as r:
+            return r.status == 200
+    except Exception:  # noqa: BLE001 - any failure means "not answering yet"
+        return False
+
+
+def wait_healthy(url: str, limit_s: float, what: str, say: Callable[[str], None],
+                 alive: Callable[[], str | None] = lambda: None) -> None:
+    """Polls ``url``/health with a growing pause until it answers. Every PROGRESS_EVERY_S, ``say`` tells what
+    is awaited. WarehouseError after ``limit_s`` or as soon as ``alive()`` returns a reason it never will."""
+    start = time.monotonic()
+    pause, next_note = 0.25, start + PROGRESS_EVERY_S
+    while not api_healthy(url, timeout=min(5.0, max(1.0, pause))):
+        dead = alive()
+        if dead:
+            raise WarehouseError(dead)
+        now = time.monotonic()
+        if now - start > limit_s:
+            raise WarehouseError(f"{what} did not answer on {url}/health within {limit_s:.0f} s")
+        if now >= next_note:
+            say(f"still waiting for {what} at {url}/health ({now - start:.0f} s of at most {limit_s:.0f} s)")
+            next_note = now + PROGRESS_EVERY_S
+        time.sleep(pause)
+        pause = min(5.0, pause * 2)
+
+
+def start_timeout_s() -> float:
+    raw = os.environ.get(START_TIMEOUT_ENV)
+    if raw is None:
+        return START_TIMEOUT_S
+    try:
+        value = float(raw)
+    except ValueError:
+        value = -1.0
+    if value <= 0:
+        raise WarehouseError(f"{START_TIMEOUT_ENV}={raw!r}: expected a positive number of seconds")
+    return value
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _die_with_parent() -> None:
+    """In the child: receive SIGTERM if the parent dies, even by SIGKILL (Linux prctl)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def start_server(home: Path, say: Callable[[str], None], port: int | None = None) -> tuple[subprocess.Popen, str]:
+    """Starts `prefect server start` on 127.0.0.1 with its SQLite database in ``home``; waits until healthy."""
+    port = port or free_port()
+    url = f"http://127.0.0.1:{port}/api"
+    home.mkdir(parents=True, exist_ok=True)
+    log_path = home / "server.log"
+    env = dict(os.environ, PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    env.pop("PREFECT_API_URL", None)
+    env.pop("PREFECT_PROFILE", None)
+    prefect_bin = Path(sys.executable).with_name("prefect")
+    cmd = [str(prefect_bin) if prefect_bin.exists() else "prefect", "server", "start",
+           "--host", "127.0.0.1", "--port", str(port)]
+    limit = start_timeout_s()
+    say(f"starting a local Prefect server on {url} (SQLite in {home}, log {log_path}); "
+        f"waiting up to {limit:.0f} s for it to answer ...")
+    with open(log_path, "ab") as log:
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, preexec_fn=_die_with_parent)
+
+    def exited() -> str | None:
+        if proc.poll() is None:
+            return None
+        tail = log_path.read_text(errors="replace")[-2000:]
+        return f"the local Prefect server exited with code {proc.returncode}; its log ({log_path}) ends with:\n{tail}"
+
+    t0 = time.monotonic()
+    try:
+        wait_healthy(url, limit, "the local Prefect server", say, exited)
+    except WarehouseError as exc:
+        stop_process(proc)
+        raise WarehouseError(f"{exc}\n(server log: {log_path}; on a loaded machine allow more time with "
+                             f"{START_TIMEOUT_ENV}=SECONDS)") from None
+    except BaseException:
+        stop_process(proc)
+        raise
+    say(f"local Prefect server ready after {time.monotonic() - t0:.0f} s")
+    return proc, url
+
+
+def stop_process(proc: subprocess.Popen, grace_s: float = 20.0) -> None:
+    """SIGTERM to the child's process group, SIGKILL after ``grace_s``; reaps it."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+
+
+def require_api(url: str, say: Callable[[str], None]) -> None:
+    """Fails with a clear message when the configured server at ``url`` does not answer within
+    CONFIGURED_TIMEOUT_S (retried with backoff meanwhile)."""
+    if api_healthy(url):
+        return
+    say(f"the Prefect server at PREFECT_API_URL={url} does not answer yet; retrying for up to "
+        f"{CONFIGURED_TIMEOUT_S:.0f} s ...")
+    try:
+        wait_healthy(url, CONFIGURED_TIMEOUT_S, "the configured Prefect server", say)
+    except WarehouseError:
+        raise WarehouseError(
+            f"the Prefect server at PREFECT_API_URL={url} (from the environment or the active Prefect profile) "
+            f"did not answer within {CONFIGURED_TIMEOUT_S:.0f} s; start it (`prefect server start` or "
+            "`ngsim serve`), or unset PREFECT_API_URL (`prefect config unset PREFECT_API_URL`) to let ngsim "
+            "start a local one"
+        ) from None
+
+
+def _serve_url(warehouse_dir: Path) -> str | None:
+    marker = local_home(warehouse_dir) / SERVE_URL_FILE
+    if marker.exists():
+        url = marker.read_text().strip()
+        if url and api_healthy(url, timeout=1.0):
+            return url
+    return None
+
+
+def _drain_prefect_workers() -> None:
+    """Sends the logs and events still queued to the server before it stops (else they fail at exit)."""
+    for worker in (APILogWorker, EventsWorker):
+        try:
+            worker.drain_all(timeout=10)
+        except Exception:  # noqa: BLE001 - best effort at shutdown
+            pass
+
+
+@contextmanager
+def prefect_api(warehouse_dir: Path, say: Callable[[str], None]) -> Iterator[str]:
+    """The Prefect API for a command that runs a flow in this process: the configured one, else a running
+    `ngsim serve`'s for this warehouse, else a local server started here and stopped on exit."""
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    url = configured_api_url()
+    if url:
+        require_api(url, say)
+        yield url
+        return
+    url = _serve_url(warehouse_dir)
+    proc = None
+    if url is None:
+        proc, url = start_server(local_home(warehouse_dir), say)
+    os.environ["PREFECT_API_URL"] = url  # for subprocesses (the task runner's workers)
+    try:
+        with temporary_settings(updates={PREFECT_API_URL: url}):
+            yield url
+            if proc is not None:
+                _drain_prefect_workers()
+    finally:
+        del os.environ["PREFECT_API_URL"]
+        if proc is not None:
+            stop_process(proc)
