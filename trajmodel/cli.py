@@ -27,9 +27,9 @@ def _fail(err: Exception) -> None:
 def _handled():
     from schemas.warehouse import WarehouseError
     from trajmodel.models import UnknownModel
-    from trajmodel.train import CheckpointMismatch, TrainingDiverged
+    from trajmodel.train import CheckpointMismatch, TrainingDiverged, TrainingFailed
 
-    return (WarehouseError, UnknownModel, CheckpointMismatch, TrainingDiverged, FileNotFoundError, ValueError)
+    return (WarehouseError, UnknownModel, CheckpointMismatch, TrainingDiverged, TrainingFailed, FileNotFoundError, ValueError)
 
 
 @app.command()
@@ -61,8 +61,17 @@ def train(
     resume: bool = typer.Option(False, help="Continue run --run-id after its last checkpoint."),
     nproc: int = typer.Option(1, help="Data-parallel processes (spawns torchrun; gloo on CPU, nccl on CUDA)."),
     progress: bool = typer.Option(True, help="Show the progress bar."),
+    patience: int = typer.Option(5, help="Validations without a new best validation loss before stopping."),
+    val_every: int = typer.Option(0, help="Training samples between validations (0: once per epoch)."),
+    budget_s: Optional[float] = typer.Option(None, help="Wall seconds for the training loop (default: no limit)."),
+    scheduler: str = typer.Option("none", help="none | exponential (uses --lr-decay) | plateau (ReduceLROnPlateau)."),
+    threads: Optional[int] = typer.Option(None, help="CPU threads (default: TRAJMODEL_THREADS or the free cores: usable cores less the load average)."),
+    amp: str = typer.Option("auto", help="bf16 autocast: auto (CUDA only) | on | off."),
+    compile_model: bool = typer.Option(False, "--compile/--no-compile", help="torch.compile the loss (CUDA)."),
+    log_every: int = typer.Option(10, help="Optimiser steps per train row of metrics.csv."),
 ) -> None:
-    """Train a model on the train split (validation each epoch, checkpoint each epoch)."""
+    """Train a model on the train split: validation each epoch (or --val-every samples), early stopping after
+    --patience validations without improvement, best.pt beside last.pt, metrics.csv and TensorBoard in the run."""
     from trajmodel.runs import new_run_id
     from trajmodel.train import TrainConfig, train as run_train
 
@@ -73,6 +82,16 @@ def train(
             opts[k] = json.loads(v)
         except json.JSONDecodeError:
             opts[k] = v
+    try:
+        if nproc < 1:
+            raise ValueError(f"--nproc must be an integer >= 1, not {nproc}")
+        cfg = TrainConfig(warehouse=str(warehouse), model=model, protocol=protocol, epochs=epochs, batch_size=batch_size,
+                          lr=lr, lr_decay=lr_decay, device=device, seed=seed, max_samples=max_samples,
+                          max_val_samples=max_val_samples, model_options=opts, run_id=run_id, patience=patience,
+                          val_every=val_every, budget_s=budget_s, scheduler=scheduler, threads=threads, amp=amp,
+                          compile=compile_model, log_every=log_every)
+    except ValueError as err:
+        _fail(err)
     if nproc > 1:
         rid = run_id or new_run_id(model)
         args = [a for a in sys.argv[1:] if not a.startswith("--nproc")]
@@ -85,18 +104,12 @@ def train(
                "-m", "trajmodel.cli", *args]
         console.print("running: " + " ".join(cmd))
         raise typer.Exit(subprocess.call(cmd, env={**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}))
-    cfg = TrainConfig(warehouse=str(warehouse), model=model, protocol=protocol, epochs=epochs, batch_size=batch_size,
-                      lr=lr, lr_decay=lr_decay, device=device, seed=seed, max_samples=max_samples, max_val_samples=max_val_samples,
-                      model_options=opts, run_id=run_id)
     try:
-        from trajmodel.models import build_model
-
-        build_model(model)  # unknown names fail before any data is read
         rid = run_train(cfg, resume=resume, progress=progress)
     except _handled() as err:
         _fail(err)
     if int(os.environ.get("RANK", 0)) == 0:
-        console.print(f"run [bold]{rid}[/bold] finished: {Path(warehouse) / 'models' / rid}")
+        console.print(f"run [bold]{rid}[/bold] done: {Path(warehouse) / 'models' / rid}")
 
 
 def _print_result(res: dict) -> None:

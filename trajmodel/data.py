@@ -20,6 +20,7 @@ sorted key (dataset, vehicle, frame) tells whether an index still belongs to the
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -73,6 +74,9 @@ class Batch:
 
 def _key(ds: np.ndarray, veh: np.ndarray, frame: np.ndarray) -> np.ndarray:
     return (ds.astype(np.int64) << _DS_SHIFT) | (veh.astype(np.int64) << _VEH_SHIFT) | frame.astype(np.int64)
+
+
+_BATCH_TENSORS = ("xy", "target_row", "hist_ok", "fut_avail", "nbr_rows", "lat_onehot", "lon_onehot")
 
 
 class SplitData:
@@ -161,21 +165,33 @@ class SplitData:
         return int(self.target_row.shape[0])
 
     # -- the batch ----------------------------------------------------------------------------------
+    def to(self, device: torch.device | str) -> "SplitData":
+        """A copy whose batch tensors (``xy``, ``target_row``, ``hist_ok``, ``fut_avail``, ``nbr_rows``, the
+        one-hot labels) live on ``device``: :meth:`batch` then gathers on that device (the CUDA training path,
+        no host-to-device copy per batch). ``key``, ``dataset``, ``lat`` and ``lon`` stay on the CPU.
+        About 180 bytes per sample, 1.1 GB for the full NGSIM train split."""
+        moved = copy.copy(self)
+        for name in _BATCH_TENSORS:
+            setattr(moved, name, getattr(self, name).to(device))
+        return moved
+
     def batch(self, index: torch.Tensor, protocol: str = "sta") -> Batch:
-        """The batch of samples ``index`` (1-D int64), built with tensor gathers only."""
-        index = index.to(torch.int64)
+        """The batch of samples ``index`` (1-D int64), built with tensor gathers only, on the device the split's
+        tensors live on (see :meth:`to`)."""
+        dev = self.xy.device
+        index = index.to(dev, torch.int64)
         n_fut = fut_len(protocol)
         b = index.shape[0]
         row = self.target_row[index]  # (B,)
         ref = self.xy[row]  # (B, 2) the target's position at t
-        offs = torch.arange(-HIST_FRAMES, 1, STEP)  # -30, -28, ..., 0
+        offs = torch.arange(-HIST_FRAMES, 1, STEP, device=dev)  # -30, -28, ..., 0
 
         h_rows = (row[:, None] + offs[None, :]).clamp(min=0)  # (B, 16)
         hist = (self.xy[h_rows] - ref[:, None, :]) * self.hist_ok[index][:, None, None]
         hist = hist.transpose(0, 1).contiguous()
 
         # future: rows i+2, i+4, ... while the track lasts
-        k = torch.arange(1, n_fut + 1)
+        k = torch.arange(1, n_fut + 1, device=dev)
         f_ok = k[None, :] <= self.fut_avail[index][:, None]  # (B, T)
         f_rows = (row[:, None] + STEP * k[None, :]).clamp(max=self.xy.shape[0] - 1)
         fut = ((self.xy[f_rows] - ref[:, None, :]) * f_ok[..., None]).transpose(0, 1).contiguous()

@@ -55,7 +55,7 @@ def score(model, data: SplitData, protocol: str, device, max_samples: int | None
 def load_run_model(warehouse_dir: Path, run_id: str, device="cpu"):
     """(run row, model with the checkpoint's weights)."""
     run = get_run(warehouse_dir, run_id)
-    ckpt = load_checkpoint(run_dir(warehouse_dir, run_id) / "checkpoint.pt", run["model"])
+    ckpt = load_checkpoint(run_dir(warehouse_dir, run_id) / "best.pt", run["model"])  # the best validation loss (trajmodel/train.py)
     cfg = ckpt["config"]
     model = build_model(run["model"], fut_len(cfg["protocol"]), **cfg.get("model_options", {}))
     model.load_state_dict(ckpt["state_dict"])

@@ -24,6 +24,6 @@ def test_data_parallel_two_cpu_processes(sim_warehouse):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     run = get_run(sim_warehouse, "ddp-run")
     assert run["status"] == "finished"
-    ckpt = load_checkpoint(run_dir(sim_warehouse, "ddp-run") / "checkpoint.pt", "sta-lstm")
-    assert ckpt["history"][0]["samples"] == 256  # 128 per rank, counted over both
+    ckpt = load_checkpoint(run_dir(sim_warehouse, "ddp-run") / "last.pt", "sta-lstm")
+    assert ckpt["state"]["samples"] == 256  # 128 per rank, counted over both
     assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values())

@@ -12,12 +12,12 @@ from trajmodel.train import CheckpointMismatch, TrainConfig, TrainingDiverged, l
 
 
 def _cfg(wh, model="sta-lstm", **kw):
-    base = dict(warehouse=str(wh), model=model, epochs=2, max_samples=384, max_val_samples=256, batch_size=64, seed=7)
+    base = dict(warehouse=str(wh), model=model, epochs=2, max_samples=384, max_val_samples=256, batch_size=64, seed=7, threads=1)
     return TrainConfig(**{**base, **kw})
 
 
 def _weights(wh, run_id):
-    return load_checkpoint(run_dir(wh, run_id) / "checkpoint.pt")["state_dict"]
+    return load_checkpoint(run_dir(wh, run_id) / "last.pt")["state_dict"]
 
 
 def test_resume_gives_the_same_weights_and_seed_is_deterministic(sim_warehouse):
@@ -25,14 +25,17 @@ def test_resume_gives_the_same_weights_and_seed_is_deterministic(sim_warehouse):
     again = train(_cfg(sim_warehouse), progress=False)
     part = train(_cfg(sim_warehouse), progress=False, stop_after_epoch=1)
     assert get_run(sim_warehouse, part)["status"] == "running"
-    assert load_checkpoint(run_dir(sim_warehouse, part) / "checkpoint.pt")["epoch"] == 1
+    assert load_checkpoint(run_dir(sim_warehouse, part) / "last.pt")["epoch"] == 1
     resumed = train(_cfg(sim_warehouse, run_id=part), resume=True, progress=False)
     assert resumed == part
     a, b, c = _weights(sim_warehouse, full), _weights(sim_warehouse, again), _weights(sim_warehouse, part)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert all(torch.equal(a[k], c[k]) for k in a)
-    ckpt = load_checkpoint(run_dir(sim_warehouse, part) / "checkpoint.pt")
+    ckpt = load_checkpoint(run_dir(sim_warehouse, part) / "last.pt")
     assert ckpt["data_version"] == "test-v1" and ckpt["config"]["model"] == "sta-lstm" and ckpt["epoch"] == 2
+    rows = (run_dir(sim_warehouse, part) / "metrics.csv").read_text().splitlines()
+    assert rows[0] == "step,samples,epoch,phase,loss,lr,wall_s"
+    assert [r.split(",")[3] for r in rows[1:]].count("val") == 2  # one validation per epoch, none repeated by resume
     run = get_run(sim_warehouse, part)
     assert run["status"] == "finished" and run["epochs_done"] == 2 and run["data_source"] == "simulator"
 
@@ -48,7 +51,8 @@ def test_nan_loss_stops_with_a_clear_message(sim_warehouse, monkeypatch):
 
     monkeypatch.setattr(STALSTM, "loss", lambda self, batch, e, t: self(batch).pred.sum() * float("nan"))
     with pytest.raises(TrainingDiverged, match=r"loss became nan at epoch 1, batch 1 .* lower --lr"):
-        train(_cfg(sim_warehouse, epochs=1), progress=False)
+        train(_cfg(sim_warehouse, epochs=1, run_id="nan-run"), progress=False)
+    assert get_run(sim_warehouse, "nan-run")["status"] == "failed"
 
 
 def test_evaluate_appends_results_and_latest_runs(sim_warehouse):

@@ -115,6 +115,9 @@ class CSLSTMManeuver(CSLSTM):
             pre = min(round(total_epochs * 5 / 8), total_epochs - 1) if total_epochs > 1 else 0
         return epoch < pre
 
+    def objective(self, epoch: int, total_epochs: int) -> str:
+        return "mse" if self._pretraining(epoch, total_epochs) else "nll+bce"
+
     def forward(self, batch: Batch) -> Output:
         """Training-time decode, conditioned on the true maneuvers (reference model.py L109-113)."""
         enc = self.encode(batch)

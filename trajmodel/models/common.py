@@ -42,6 +42,11 @@ class TrajectoryModel(nn.Module):
     def loss(self, batch: Batch, epoch: int, total_epochs: int) -> torch.Tensor:
         return masked_mse(self(batch).pred[..., :2], batch.fut, batch.op_mask)
 
+    def objective(self, epoch: int, total_epochs: int) -> str:
+        """Name of the loss ``loss`` computes in this epoch; validation losses are comparable (early stopping,
+        best checkpoint) only within one objective."""
+        return "mse"
+
     def predict(self, batch: Batch) -> Output:
         """What evaluation scores: ``pred[..., :2]`` is the point prediction (feet)."""
         return self(batch)

@@ -50,6 +50,10 @@ class TransformerLayer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         a, w = self.attn(x, x, x, need_weights=True, average_attn_weights=True)
+        if w is None and x.shape[0] == 0:
+            # torch's fast path (eval mode without grad) returns no weights for an empty batch (N = 0, e.g. a
+            # batch of neighbour-free samples); the weights of no sequence are an empty (0, L, L) tensor
+            w = x.new_zeros(x.shape[0], x.shape[1], x.shape[1])
         x = self.norm1(x + self.drop(a))
         return self.norm2(x + self.drop(self.ff(x))), w
 
