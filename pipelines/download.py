@@ -40,6 +40,7 @@ from urllib.parse import quote, urlencode, urlparse
 from rich.console import Console
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn, TransferSpeedColumn
 
+from pipelines.ingest import file_sha256
 from schemas.raw import DATAGOV_HEADER
 
 MANIFEST_NAME = ".ngsim-download.json"
@@ -143,14 +144,6 @@ def _write_manifest(raw_dir: Path, manifest: dict) -> None:
     os.replace(tmp, path)
 
 
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(1 << 22):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _utc() -> str:
     return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
@@ -158,7 +151,7 @@ def _utc() -> str:
 def _recorded_complete(path: Path, entry: dict | None) -> bool:
     """The file is there with the size and digest the manifest recorded for it."""
     return bool(entry) and path.is_file() and path.stat().st_size == entry.get("bytes") \
-        and sha256_of(path) == entry.get("sha256")
+        and file_sha256(path) == entry.get("sha256")
 
 
 # -- one transfer ------------------------------------------------------------------------------------------------
@@ -187,10 +180,11 @@ def _content_range_start(value: str | None) -> int | None:
         return None
 
 
-def fetch(remote: RemoteFile, dest: Path, on_bytes: Callable[[int, int | None], None] = lambda n, total: None) -> str:
+def fetch(remote: RemoteFile, dest: Path,
+          on_bytes: Callable[[int, int | None], None] = lambda n, total: None) -> tuple[str, str]:
     """Fetch ``remote`` into ``dest`` through ``dest.part``, resuming a partial file; verify; rename into place.
 
-    Returns 'downloaded' or 'resumed'. ``on_bytes(n, total)`` is called with each chunk's size (and the total once
+    Returns ('downloaded' or 'resumed', the file's SHA-256). ``on_bytes(n, total)`` is called with each chunk's size (and the total once
     known, the bytes already on disk included)."""
     part = dest.with_name(dest.name + ".part")
     start = part.stat().st_size if part.exists() else 0
@@ -238,7 +232,7 @@ def fetch(remote: RemoteFile, dest: Path, on_bytes: Callable[[int, int | None], 
         raise DownloadError(f"{remote.name}: {size:,} bytes received from {remote.url}; expected the published "
                             f"{remote.size:,} bytes" + ("; the partial file was removed" if size > remote.size else
                                                         "; run again to resume"))
-    digest = sha256_of(part)
+    digest = file_sha256(part)
     if remote.sha256 is not None and digest != remote.sha256:
         bad = part.with_name(dest.name + ".bad")
         os.replace(part, bad)
@@ -246,7 +240,7 @@ def fetch(remote: RemoteFile, dest: Path, on_bytes: Callable[[int, int | None], 
                             f"the published {remote.sha256}; the file was moved to {bad} and will be fetched "
                             f"again on the next run")
     os.replace(part, dest)
-    return action
+    return action, digest
 
 
 # -- extraction --------------------------------------------------------------------------------------------------
@@ -345,8 +339,8 @@ def download(raw_dir: Path, files: tuple[RemoteFile, ...], source: str, progress
                 part = dest.with_name(dest.name + ".part")
                 if part.exists():
                     bar.update(task, completed=part.stat().st_size)
-                action = fetch(f, dest, on_bytes)
-                entry = {"url": f.url, "bytes": dest.stat().st_size, "sha256": sha256_of(dest), "completed_utc": _utc(),
+                action, digest = fetch(f, dest, on_bytes)
+                entry = {"url": f.url, "bytes": dest.stat().st_size, "sha256": digest, "completed_utc": _utc(),
                          "verified_against": "published size and SHA-256" if f.sha256 else "nothing published"}
                 manifest["files"][f.name] = entry
                 _write_manifest(raw_dir, manifest)
