@@ -7,13 +7,14 @@ for the three file layouts. Calibration targets: ``shared/spec/ngsim-traffic-fac
 
 Python API::
 
-    simulate_period(site, period, minutes, seed, noise_ft=0.15) -> polars.DataFrame   # one file's rows
-    write_dataset(out, seed=0, minutes=15.0, fmt="fhwa-txt", noise_ft=0.15, progress=False) -> list[Path]
+    simulate_period(site, period, minutes, seed, noise_ft=DEFAULT_NOISE_FT) -> polars.DataFrame  # one file's rows
+    write_dataset(out, seed=0, minutes=15.0, fmt="fhwa-txt", noise_ft=DEFAULT_NOISE_FT, progress=False) -> list[Path]
 """
 
 from __future__ import annotations
 
-from pipelines.synth.api import FORMATS, period_seed, simulate_period, write_dataset
+from pipelines.synth.api import FORMATS, period_seed, simulate_period
+from pipelines.synth.cli import write_dataset
 from pipelines.synth.frame import SCHEMA
 from pipelines.synth.sites import SITES, get_period
 

@@ -1,4 +1,4 @@
-"""simulate_period and write_dataset: the simulator's public entry points."""
+"""simulate_period: one period's rows in memory (write_dataset, which writes files, is in pipelines.synth.cli)."""
 
 from __future__ import annotations
 
@@ -7,11 +7,13 @@ from pathlib import Path
 
 import polars as pl
 
-from pipelines.synth.frame import build_frame
+from pipelines.synth.frame import DEFAULT_NOISE_FT, build_frame
 from pipelines.synth.sim import Simulation
 from pipelines.synth.sites import get_period
 
-FORMATS = ("fhwa-txt", "fhwa-csv", "datagov-csv")
+from pipelines.synth.writers import FORMATS
+
+__all__ = ["FORMATS", "period_seed", "simulate_period", "simulate_periods"]
 
 
 def period_seed(seed: int, site: str, period: int) -> int:
@@ -20,7 +22,7 @@ def period_seed(seed: int, site: str, period: int) -> int:
     return (seed * 1_000_003 + dataset_id * 7919) % (2**63)
 
 
-def simulate_period(site: str, period: int, minutes: float, seed: int, noise_ft: float = 0.15,
+def simulate_period(site: str, period: int, minutes: float, seed: int, noise_ft: float = DEFAULT_NOISE_FT,
                     progress: Callable[[float], None] | None = None) -> pl.DataFrame:
     """Simulate one NGSIM period and return its rows as the 18 FHWA columns (schemas.raw.SOURCE_COLUMNS names,
     Polars types of the DuckDB types), sorted by vehicle_id then frame_id. Deterministic for (site, period,
@@ -32,20 +34,10 @@ def simulate_period(site: str, period: int, minutes: float, seed: int, noise_ft:
     return simulate_periods([(site, period, seed)], minutes, noise_ft, progress)[0]
 
 
-def simulate_periods(jobs: list[tuple[str, int, int]], minutes: float, noise_ft: float = 0.15,
+def simulate_periods(jobs: list[tuple[str, int, int]], minutes: float, noise_ft: float = DEFAULT_NOISE_FT,
                      progress: Callable[[float], None] | None = None) -> list[pl.DataFrame]:
     """Several (site, period, seed) simulated together in one vectorised run; each result is identical to
     simulate_period's for the same arguments."""
     specs = [(*get_period(site, period), seed) for site, period, seed in jobs]
     traces = Simulation(specs, minutes).run(progress)
     return [build_frame(tr, s, p, noise_ft, seed) for tr, (s, p, seed) in zip(traces, specs)]
-
-
-def write_dataset(out: Path, seed: int = 0, minutes: float = 15.0, fmt: str = "fhwa-txt", noise_ft: float = 0.15,
-                  progress: bool = False) -> list[Path]:
-    """Simulate the six periods (derived seeds, see period_seed) and write them under `out` in layout `fmt`:
-    'fhwa-txt' (six .txt, the real download names), 'fhwa-csv' (six .csv with the 18-name header) or
-    'datagov-csv' (one data.transportation.gov combined CSV). Returns the paths written."""
-    from pipelines.synth.cli import run_dataset
-
-    return run_dataset(Path(out), seed=seed, minutes=minutes, fmt=fmt, noise_ft=noise_ft, progress=progress)[0]

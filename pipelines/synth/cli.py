@@ -7,6 +7,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import time
 import warnings
@@ -18,8 +20,12 @@ from pathlib import Path
 
 import polars as pl
 
-from pipelines.synth.api import FORMATS
-from pipelines.synth.sites import SITES
+import pipelines.synth.writers as writers
+from pipelines.synth.api import period_seed
+from pipelines.synth.frame import DEFAULT_NOISE_FT, MeasurementErrors, build_frame
+from pipelines.synth.sim import SIM_VERSION, Simulation
+from pipelines.synth.sites import SITES, get_period
+from pipelines.synth.writers import FORMATS
 
 PARALLEL_FROM_MINUTES = 3.0
 """From this many minutes per file on, the two sites are simulated in two worker processes (if cores allow)."""
@@ -50,12 +56,6 @@ def _part_name(site: str, period: int) -> str:
 def _write_group(args: tuple[list[tuple[str, int]], float, int, float, str, Path, object]) -> list[PeriodSummary]:
     """Simulate a group of periods in one vectorised run and write each file as soon as its frame is built
     (a worker process's share of the six; only the summaries travel back)."""
-    from pipelines.synth import writers
-    from pipelines.synth.api import period_seed
-    from pipelines.synth.frame import build_frame
-    from pipelines.synth.sim import Simulation
-    from pipelines.synth.sites import get_period
-
     group, minutes, seed, noise_ft, fmt, out, report = args
     t0 = time.perf_counter()
     specs = [(*get_period(s, p), period_seed(seed, s, p)) for s, p in group]
@@ -71,7 +71,8 @@ def _write_group(args: tuple[list[tuple[str, int]], float, int, float, str, Path
         elif fmt == "fhwa-csv":
             name = writers.write_fhwa_csv(df, out / Path(p.file_name).with_suffix(".csv")).name
         else:
-            writers.write_datagov_part(df, site, out / _part_name(site, period))
+            writers.write_datagov_part(df, site, out / _part_name(site, period), writers.Disorder(seed),
+                                       _jobs().index((site, period)))
             name = f"{writers.DATAGOV_FILE} [{site} {p.label}]"
         summaries.append(_summary(site, period, name, df, secs + time.perf_counter() - t1))
         del df
@@ -85,12 +86,20 @@ def _summary(site: str, period: int, file: str, df: pl.DataFrame, seconds: float
                          ",".join(map(str, lanes)), round(mph, 1), round(seconds, 1))
 
 
-def run_dataset(out: Path, seed: int = 0, minutes: float = 15.0, fmt: str = "fhwa-txt", noise_ft: float = 0.15,
+def write_dataset(out: Path, seed: int = 0, minutes: float = 15.0, fmt: str = "fhwa-txt",
+                  noise_ft: float = DEFAULT_NOISE_FT, progress: bool = False) -> list[Path]:
+    """Simulate the six periods (derived seeds, see period_seed) and write them under `out` in layout `fmt`:
+    'fhwa-txt' (six .txt, the real download names), 'fhwa-csv' (six .csv with the 18-name header) or
+    'datagov-csv' (one data.transportation.gov combined CSV, with the real export's disorder and duplicates),
+    plus the hidden provenance sidecar (SIDECAR). Returns the data files written."""
+    return run_dataset(Path(out), seed=seed, minutes=minutes, fmt=fmt, noise_ft=noise_ft, progress=progress)[0]
+
+
+def run_dataset(out: Path, seed: int = 0, minutes: float = 15.0, fmt: str = "fhwa-txt", noise_ft: float = DEFAULT_NOISE_FT,
                 progress: bool = False, workers: int | None = None) -> tuple[list[Path], list[PeriodSummary]]:
     """Simulate the six periods and write them in layout `fmt`. With several cores the two sites run in two
     worker processes that write their own files (the output is the same either way). Returns the paths written
     and a summary per period; a period's seconds are those of the run it was part of plus its writing."""
-    from pipelines.synth import writers
 
     if fmt not in FORMATS:
         raise ValueError(f"unknown format {fmt!r}: expected one of {', '.join(FORMATS)}")
@@ -145,11 +154,45 @@ def run_dataset(out: Path, seed: int = 0, minutes: float = 15.0, fmt: str = "fhw
     by_job = {(s.site, s.period): s for k in results for s in results[k]}
     summaries = [by_job[j] for j in jobs]
     if fmt == "datagov-csv":
-        path = out / writers.DATAGOV_FILE
-        writers.join_datagov_parts([out / _part_name(*j) for j in jobs], path)
-        return [path], summaries
-    suffix = ".txt" if fmt == "fhwa-txt" else ".csv"
-    return [out / Path(SITES[s].periods[p].file_name).with_suffix(suffix) for s, p in jobs], summaries
+        paths = [out / writers.DATAGOV_FILE]
+        writers.join_datagov_parts([out / _part_name(*j) for j in jobs], paths[0])
+    else:
+        suffix = ".txt" if fmt == "fhwa-txt" else ".csv"
+        paths = [out / Path(SITES[s].periods[p].file_name).with_suffix(suffix) for s, p in jobs]
+    write_sidecar(out, paths, seed=seed, minutes=minutes, fmt=fmt, noise_ft=noise_ft)
+    return paths, summaries
+
+
+SIDECAR = ".ngsim-synth.json"
+"""The hidden provenance file `ngsim synth` writes beside its data files (hidden files are not raw data)."""
+
+
+def sidecar_record(paths: list[Path], seed: int, minutes: float, fmt: str, noise_ft: float) -> dict:
+    """What the sidecar holds: generator, simulator version, seed, minutes, format, the measurement-error and (for
+    the combined CSV) disorder settings, and the sha256 of each data file."""
+    record = {"generator": "ngsim synth", "version": SIM_VERSION, "seed": int(seed), "minutes": float(minutes),
+              "format": fmt, "noise": MeasurementErrors(noise_ft).settings() | {"on": noise_ft > 0}}
+    if fmt == "datagov-csv":
+        record["disorder"] = writers.Disorder(seed).settings()
+    record["files"] = {p.name: _sha256(p) for p in paths}
+    return record
+
+
+def write_sidecar(out: Path, paths: list[Path], **settings) -> Path:
+    """Writes SIDECAR atomically (a temporary file, then a rename), after the data files."""
+    target = Path(out) / SIDECAR
+    tmp = target.with_name(f"{SIDECAR}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(sidecar_record(paths, **settings), indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, target)
+    return target
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _run_pool(groups, minutes, seed, noise_ft, fmt, out, with_progress, on_progress, results) -> None:

@@ -1,12 +1,16 @@
 """From a simulated trace to the 18 FHWA columns of one NGSIM file (``shared/spec/ngsim-traffic-facts.md`` §0).
 
-- Vehicle_ID: ascending by the time of entry into the recorded section, restarting at 1 in each file.
+- Recording window: the rows of the window's frames only. Vehicles already on the section when it opens are
+  recorded from its first frame; the others from their entry until they leave.
+- Vehicle_ID: ascending by the first recorded frame, restarting at 1 in each file.
 - Rows sorted by Vehicle_ID then Frame_ID; frames contiguous per vehicle; Total_Frames = the vehicle's row count.
 - Global_Time (ms, UTC epoch) = the period's offset + 100 * Frame_ID.
-- Local_X/Local_Y: front centre, feet; measurement noise of NGSIM's magnitude is added here (``noise_ft``, the
-  standard deviation of an independent Gaussian per frame and axis; facts §4.4 gives no amplitude, so it is a
-  parameter). Global_X/Y are a fixed rotation + offset of the (noisy) Local_X/Y per site (State Plane feet).
-- Lane_ID from the noise-free lateral position: it switches when the front centre crosses the lane line.
+- Local_X/Local_Y: front centre, feet, with NGSIM's measurement errors (:class:`MeasurementErrors`, on unless
+  ``noise_ft`` is 0): correlated heavy-tailed position errors, v_Vel/v_Acc derived from the recorded positions
+  (staircase speed, acceleration clipped at +-11.2 ft/s², facts §0), Lane_ID from the recorded lateral position (so
+  it flickers near lane lines, facts §4.1), and a per-vehicle bias of the detected front edge (so queued vehicles
+  occasionally overlap). With ``noise_ft`` = 0 every column is exact: v_Vel/v_Acc the simulated ones, Lane_ID
+  from the true lateral position. Global_X/Y are a fixed rotation + offset of the recorded Local_X/Y.
 - Preceding/Following: the nearest recorded vehicle ahead/behind in the same Lane_ID in the same frame (0 =
   none); Space_Headway front centre to front centre (ft), Time_Headway = Space_Headway / v_Vel (s), 9999.99
   when v_Vel is 0, and both 0 without a preceding vehicle.
@@ -18,11 +22,14 @@ from __future__ import annotations
 
 import math
 
+from dataclasses import asdict, dataclass
+
 import numpy as np
 import polars as pl
+from scipy.signal import lfilter
 
 from pipelines.synth.model import FT
-from pipelines.synth.sim import Geometry, Trace
+from pipelines.synth.sim import DT, Geometry, Trace
 from pipelines.synth.sites import Period, Site
 
 SCHEMA: dict[str, pl.DataType] = {
@@ -47,6 +54,8 @@ SCHEMA: dict[str, pl.DataType] = {
 }
 """The 18 FHWA columns (schemas.raw.SOURCE_COLUMNS names) with the Polars types of their DuckDB types."""
 NO_SPEED_HEADWAY = 9999.99
+DEFAULT_NOISE_FT = 0.35
+"""The fitted amplitude of the measurement-error model (MeasurementErrors.noise_ft), ft."""
 
 
 def to_local_global(site: Site, local_x: np.ndarray, local_y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -62,25 +71,126 @@ def empty_frame() -> pl.DataFrame:
     return pl.DataFrame(schema=SCHEMA)
 
 
-def build_frame(trace: Trace, site: Site, period: Period, noise_ft: float, seed: int) -> pl.DataFrame:
-    """The recorded vehicles of `trace` as an NGSIM frame (see the module docstring)."""
+@dataclass(frozen=True)
+class MeasurementErrors:
+    """NGSIM's measurement errors, as added to the simulated positions (facts §4.3, §4.4). No source gives the
+    position error in feet (§4.4), so the amplitudes are fitted: ``noise_ft`` (the stationary standard deviation
+    of the longitudinal error) and the shape below were chosen so that v_Acc and its jerk reproduce §4.3 (share
+    of |a| > 3 m/s², jerk spread and sign changes) and Lane_ID flickers about as often as in US-101 p1 (§4.1).
+    bench/realism.py prints the resulting statistics beside the facts."""
+
+    noise_ft: float
+    """Stationary std of the longitudinal position error, ft (0 switches the whole model off)."""
+    tau_s: float = 0.3
+    """Correlation time of the position errors (AR(1)), s."""
+    tail_df: float = 3.0
+    """Degrees of freedom of the Student-t innovations (heavy tails)."""
+    lateral_ratio: float = 0.5
+    """Std of the correlated lateral error relative to the longitudinal one."""
+    lateral_white_ft: float = 0.55
+    """Std of an independent per-frame lateral error, ft (the detection jitter that makes Lane_ID flicker)."""
+    bias_ft: float = 0.8
+    """Std of a per-vehicle constant offset of the detected front edge, ft (queued vehicles overlap now and then)."""
+    hold_frames: int = 3
+    """v_Vel is the recorded displacement over this many frames, held for as many frames (a staircase)."""
+    glitch_per_s: float = 0.7
+    """Rate of tracking glitches per vehicle and second: the detected box jumps by N(0, glitch_ft) for a few frames."""
+    glitch_ft: float = 0.5
+    acc_frames: int = 4
+    """v_Acc is the second difference of the recorded positions over this many frames either side."""
+    acc_clip_ft: float = 11.2
+    """v_Acc saturates at this magnitude, ft/s² (facts §0)."""
+
+    @property
+    def on(self) -> bool:
+        return self.noise_ft > 0
+
+    def settings(self) -> dict:
+        return asdict(self)
+
+
+def _ar1(rng: np.random.Generator, n: int, sd: float, tau_s: float, df: float) -> np.ndarray:
+    """A stationary AR(1) series of n samples at DT with std sd, correlation time tau_s and Student-t(df)
+    innovations (one series over the concatenated tracks: the correlation across a track boundary is harmless)."""
+    if n == 0 or sd == 0:
+        return np.zeros(n)
+    rho = math.exp(-DT / tau_s)
+    t = rng.standard_t(df, n) / math.sqrt(df / (df - 2.0))  # unit variance
+    e = lfilter([math.sqrt(1.0 - rho * rho)], [1.0, -rho], t)
+    e[0] = t[0]
+    return sd * e
+
+
+def _glitches(rng: np.random.Generator, n: int, rate_per_s: float, sd_ft: float) -> np.ndarray:
+    """Short position jumps: at a Poisson rate a jump of N(0, sd_ft) that lasts 2-8 frames."""
+    if n == 0 or rate_per_s <= 0 or sd_ft <= 0:
+        return np.zeros(n)
+    starts = np.flatnonzero(rng.random(n) < rate_per_s * DT)
+    size = rng.normal(0.0, sd_ft, len(starts))
+    ends = np.minimum(starts + rng.integers(2, 9, len(starts)), n)
+    d = np.zeros(n + 1)
+    np.add.at(d, starts, size)
+    np.add.at(d, ends, -size)
+    return np.cumsum(d[:n])
+
+
+def _staircase_speed(y_ft: np.ndarray, ids: np.ndarray, hold: int) -> np.ndarray:
+    """v_Vel as NGSIM's: the recorded displacement over the last `hold` frames, held constant for `hold` frames
+    from each vehicle's first frame (rows sorted by vehicle then frame, contiguous frames), ft/s, never negative."""
+    n = len(y_ft)
+    start = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    first = np.repeat(start, np.diff(np.r_[start, n]))
+    k = np.arange(n) - first  # frame index within the vehicle
+    end = np.r_[start[1:], n]
+    last = np.repeat(end - 1, end - start)
+    upd = first + (k // hold) * hold  # the update frame of this row's step of the staircase
+    hi = np.minimum(upd + hold, last)
+    lo = np.maximum(hi - hold, first)
+    span = np.maximum(hi - lo, 1)
+    v = (y_ft[hi] - y_ft[lo]) / (span * DT)
+    return np.maximum(v, 0.0)
+
+
+def _second_difference(y_ft: np.ndarray, ids: np.ndarray, k: int) -> np.ndarray:
+    """v_Acc from the recorded positions: (y[t+k] - 2 y[t] + y[t-k]) / (k DT)², ft/s², with the offsets clamped to
+    each vehicle's first and last frame (rows sorted by vehicle then frame, contiguous frames)."""
+    n = len(y_ft)
+    start = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    end = np.r_[start[1:], n]
+    first = np.repeat(start, end - start)
+    last = np.repeat(end - 1, end - start)
+    i = np.arange(n)
+    lo = np.maximum(i - k, first)
+    hi = np.minimum(i + k, last)
+    h1, h2 = (i - lo) * DT, (hi - i) * DT
+    ok = (h1 > 0) & (h2 > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = 2.0 * ((y_ft[hi] - y_ft[i]) / np.where(ok, h2, 1.0) - (y_ft[i] - y_ft[lo]) / np.where(ok, h1, 1.0)) / np.where(ok, h1 + h2, 1.0)
+    return np.where(ok, a, 0.0)
+
+
+def build_frame(trace: Trace, site: Site, period: Period, noise_ft: float, seed: int,
+                errors: MeasurementErrors | None = None) -> pl.DataFrame:
+    """The recorded vehicles of `trace` as an NGSIM frame (see the module docstring); `errors` overrides the
+    default shape of the measurement-error model (its noise_ft wins over `noise_ft`)."""
     first = trace.first
-    keep_v = (first >= trace.rec_start) & (first < trace.rec_end)
-    sel = keep_v[trace.vid]
+    keep_v = (first >= 0) & (first < trace.rec_end)
+    sel = keep_v[trace.vid] & (trace.step >= trace.rec_start)
     if not sel.any():
         return empty_frame()
     vid, step = trace.vid[sel], trace.step[sel]
     y_m, x_m, v_ms, acc = trace.y[sel], trace.x[sel], trace.v[sel], trace.acc[sel]
 
-    # Vehicle_ID by entry time (ties: the vehicle further downstream first, then the left-most), from the
-    # position at each vehicle's first recorded frame.
-    kept = np.flatnonzero(keep_v)
-    is_first = step == first[vid]
+    # Vehicle_ID by the first recorded frame (ties: the vehicle further downstream first, then the left-most).
+    start = np.full(len(first), np.iinfo(np.int64).max)
+    np.minimum.at(start, vid, step)
+    kept = np.flatnonzero(start < np.iinfo(np.int64).max)
+    is_first = step == start[vid]
     fy = np.zeros(len(first))
     fx = np.zeros(len(first))
     fy[vid[is_first]] = y_m[is_first]
     fx[vid[is_first]] = x_m[is_first]
-    o = np.lexsort((fx[kept], -fy[kept], first[kept]))
+    o = np.lexsort((fx[kept], -fy[kept], start[kept]))
     new_id = np.zeros(len(first), np.int64)
     new_id[kept[o]] = np.arange(1, len(kept) + 1)
 
@@ -91,19 +201,29 @@ def build_frame(trace: Trace, site: Site, period: Period, noise_ft: float, seed:
     n = len(ids)
 
     g = Geometry(site)
-    lane = g.lane_of(x_m, y_m)
+    me = errors if errors is not None else MeasurementErrors(noise_ft)
     rng = np.random.default_rng([seed, 3])
     local_y = y_m / FT
     local_x = x_m / FT
-    if noise_ft > 0:
-        local_y = local_y + rng.normal(0.0, noise_ft, n)
-        local_x = local_x + rng.normal(0.0, noise_ft, n)
+    if me.on:
+        bias = rng.normal(0.0, me.bias_ft, len(first))[vid]
+        local_y = local_y + _ar1(rng, n, me.noise_ft, me.tau_s, me.tail_df) + bias + _glitches(
+            rng, n, me.glitch_per_s, me.glitch_ft)
+        local_x = (local_x + _ar1(rng, n, me.lateral_ratio * me.noise_ft, me.tau_s, me.tail_df)
+                   + rng.normal(0.0, me.lateral_white_ft, n))
     local_x = np.round(local_x, 3) + 0.0
     local_y = np.round(local_y, 3) + 0.0
     gx, gy = to_local_global(site, local_x, local_y)
     gx, gy = np.round(gx, 3), np.round(gy, 3)
-    vel = np.round(v_ms / FT, 2) + 0.0
-    vacc = np.round(acc / FT, 2) + 0.0
+    if me.on:
+        lane = g.lane_of(local_x * FT, y_m)
+        vel = np.round(_staircase_speed(local_y, ids, me.hold_frames), 2) + 0.0
+        a_ft = _second_difference(local_y, ids, me.acc_frames)
+        vacc = np.round(np.clip(a_ft, -me.acc_clip_ft, me.acc_clip_ft), 2) + 0.0
+    else:
+        lane = g.lane_of(x_m, y_m)
+        vel = np.round(v_ms / FT, 2) + 0.0
+        vacc = np.round(acc / FT, 2) + 0.0
 
     frame = (step - trace.rec_start + period.first_frame).astype(np.int64)
     gtime = period.time_offset_ms + 100 * frame

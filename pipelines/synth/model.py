@@ -18,6 +18,12 @@ A_MIN = -9.0
 """Physical braking limit, m/s²."""
 
 
+S1 = 3.5
+S1_SPEED = 20.0
+"""The IDM's s1 term (Treiber et al. 2000: s* = s0 + s1 sqrt(v/v0) + v T, here with a fixed reference speed
+S1_SPEED, m/s): drivers keep longer time gaps in slow traffic than in fast traffic (facts §4.3: median net gap 2.55 s
+at 2-4 m/s, 1.5 s above 10 m/s) while standing close (standstill spacing ≈ 5.6 m, so s0 ≈ 1 m). Metres."""
+
 COOLNESS = 0.99
 """ACC model coolness factor c (Kesting, Treiber and Helbing 2010): how much the constant-acceleration
 heuristic softens the IDM's over-reaction to a vehicle cutting in."""
@@ -36,7 +42,7 @@ def idm(v, v0, T, s0, a, b, gap, dv, a_lead=None):
     if over.any():
         ro, ao, bo = ratio[over], a[over], b[over]
         free[over] = -bo * (1.0 - (1.0 / ro) ** (ao * DELTA / bo))
-    s_star = s0 + np.maximum(0.0, v * T + v * dv / (2.0 * np.sqrt(a * b)))
+    s_star = s0 + S1 * np.sqrt(np.minimum(v / S1_SPEED, 1.0)) + np.maximum(0.0, v * T + v * dv / (2.0 * np.sqrt(a * b)))
     gap_c = np.maximum(gap, 0.05)
     a_idm = free - a * (s_star / gap_c) ** 2
     if a_lead is not None:
@@ -73,8 +79,9 @@ def draw_vehicles(rng: np.random.Generator, n: int, truck_share: float, time_gap
 
     # IDM: the NGSIM US-101 population (facts §5), truncated to plausible ranges.
     v0 = np.clip(rng.normal(30.0, 4.0, n), 22.0, 38.0)
-    T = np.clip(rng.lognormal(np.log(1.25), 0.3, n), 0.7, 2.6) * time_gap_factor
-    s0 = np.clip(rng.normal(2.2, 0.6, n), 1.0, 4.0)
+    T = np.clip(rng.lognormal(np.log(1.2), 0.4, n), 0.6, 3.2) * time_gap_factor
+    # standstill gap: front-to-front spacing at rest ≈ 5.6 m (facts §4.3: rho_jam 180 veh/km/lane) minus a length
+    s0 = np.clip(rng.normal(0.8, 0.35, n), 0.3, 2.2)
     a = np.clip(rng.lognormal(np.log(1.05), 0.3, n), 0.6, 2.0)
     b = np.clip(rng.lognormal(np.log(1.6), 0.3, n), 1.0, 3.0)
     v0[trucks] *= 0.85

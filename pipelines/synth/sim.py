@@ -13,9 +13,9 @@ How a period is made (``shared/spec/ngsim-traffic-facts.md``, cited as "facts §
   A lane change is a minimum-jerk lateral motion of 2-7 s; until its front centre crosses the lane line the
   vehicle counts as a leader in both lanes, so nobody runs into it. Lane_ID switches when the front centre crosses the lane line.
 - The road starts populated at a congested equilibrium and is warmed up before the recording window opens.
-  Only vehicles that enter the section (Local_Y >= 0, or the visible start of the on-ramp) during the window are
-  recorded, and each is followed until it leaves (facts §0: "only complete trajectories"), so a file fills at
-  the start and drains at the end. No vehicle enters the road after the window closes: it would not be
+  Vehicles on the section when the window opens are recorded from its first frame (as in the real files); those
+  that enter the section (Local_Y >= 0, or the visible start of the on-ramp) during the window are recorded
+  from their entry, and each is followed until it leaves, so a file drains at the end. No vehicle enters the road after the window closes: it would not be
   recorded, and a vehicle behind does not change how those ahead of it drive (only their lane-change
   decisions see fewer followers), which makes the drain cheap.
 
@@ -36,9 +36,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scipy.special import erfinv as _erfinv
+
 from pipelines.synth.model import FT, draw_vehicles, idm, min_jerk
 from pipelines.synth.sites import Period, Site
 
+SIM_VERSION = "2.0"
+"""The traffic model's version, written to the sidecar: bump it whenever the simulated traffic changes
+(2.0: recording window from the first frame, stochastic car following, stop-and-go bottleneck, s1 gaps,
+heterogeneous desired speeds, log-normal lane-change durations; frame.py's measurement-error model)."""
 DT = 0.1
 """Time step = NGSIM frame, s (10 Hz)."""
 UPSTREAM_M = 100.0
@@ -51,9 +57,20 @@ RAMP_SPAWN_BEFORE_M = 60.0
 """On-ramp vehicles are inserted this far upstream of the ramp's visible start."""
 WARMUP_S = 120.0
 MAX_DRAIN_S = 900.0
+ACC_NOISE_SD = 0.25
+"""Std of the drivers' acceleration noise, m/s² (faded out below 2 m/s so that stopped vehicles stay put)."""
+ACC_NOISE_TAU_S = 3.0
+NOISE_EVERY = 5
 LC_EVERY = 10
 """Steps between two MOBIL decisions (1 s)."""
 LC_COOLDOWN_S = 4.0
+LC_THRESHOLD = 1.3
+"""MOBIL threshold of a discretionary change, m/s² (with LC_NOISE it sets the rate of discretionary changes)."""
+LC_NOISE = 0.2
+"""Scale of the logistic noise on a discretionary lane-change score, m/s²."""
+LEFT_BIAS = 0.45
+AUX_PENALTY = 0.3
+HOV_TIME_GAP_FACTOR = 0.75
 LC_BASE_S = 4.0
 """Median duration of a lateral lane-change motion (facts §4.1: log-normal, speed dependent)."""
 V_FREE_MAIN = 20.0
@@ -64,8 +81,8 @@ MAX_LANES = 16
 # Rows of the state matrix S.
 (F_W, F_ID, F_HASH, F_Y, F_V, F_X, F_LANE, F_LC, F_LCO, F_LCT0, F_LCDUR, F_LCX0, F_LCX1, F_LCEND, F_LEN, F_V0,
  F_T, F_S0, F_A, F_B, F_POL, F_EXIT, F_RAMP, F_ENTRY, F_FIRST, F_WISH, F_LCS, F_WA1, F_WF1, F_WP1, F_WA2, F_WF2,
- F_WP2, F_ACC) = range(34)
-N_FIELDS = 34
+ F_WP2, F_ACC, F_VF, F_NOISE) = range(36)
+N_FIELDS = 36
 KEY_LANE = 1.0e5
 KEY_SHIFT = 2000.0
 _U53 = float(2**53)
@@ -175,6 +192,13 @@ class World:
         pts = np.array(period.bottleneck, dtype=float)
         t_rel = (np.arange(self.max_steps + 1) - self.rec_start) * DT
         self.vcap = np.interp(t_rel, pts[:, 0], pts[:, 1])
+        if period.wave_amp > 0:
+            # Stop-and-go arriving from downstream (facts §2.2: I-80 17:00-17:30 downstream 30-s speeds 0.9-10.1
+            # m/s): the cap swings with two incommensurate periods and seed-drawn phases.
+            ph = np.random.default_rng([seed, 5]).uniform(0, 2 * np.pi, 2)
+            sw = 0.7 * np.sin(2 * np.pi * t_rel / period.wave_period_s + ph[0]) + 0.3 * np.sin(
+                2 * np.pi * t_rel / (0.43 * period.wave_period_s) + ph[1])
+            self.vcap = np.maximum(self.vcap + period.wave_amp * sw, 0.3)
         self.tfac = np.interp(t_rel, pts[:, 0], pts[:, 2])
         self.done = False
         self.stats = dict(lane_changes=0, mandatory=0, clamps=0, inserted=0, steps=0)
@@ -191,6 +215,8 @@ class World:
         new["wa2"] = r.uniform(0.02, 0.1, n)
         new["wf2"] = 2 * np.pi / r.uniform(3.0, 9.0, n)
         new["wp2"] = r.uniform(0, 2 * np.pi, n)
+        # Heterogeneous desired speeds under the period's cap: each driver's own share of it.
+        new["v_factor"] = np.clip(r.normal(1.0, 0.12, n), 0.72, 1.3)
         for k, v in new.items():
             self.pool[k] = np.concatenate([self.pool[k], v]) if k in self.pool else v
         self.pool_n += n
@@ -237,6 +263,7 @@ class World:
         C[F_ENTRY] = np.where(ramp, self.g.ramp_start, 0.0)
         C[F_FIRST] = -1
         C[F_LCS] = p["lc_scale"][ids]
+        C[F_VF] = p["v_factor"][ids]
         for f, k in ((F_WA1, "wa1"), (F_WF1, "wf1"), (F_WP1, "wp1"), (F_WA2, "wa2"), (F_WF2, "wf2"), (F_WP2, "wp2")):
             C[f] = p[k][ids]
         C[F_X] = self.g.centre[lanes.astype(int)] + wobble(C, t)
@@ -287,6 +314,8 @@ class Simulation:
         self.off_start = arr(lambda g: g.off_start)
         self.off_end = arr(lambda g: g.off_end)
         self.main = arr(lambda g: g.main, np.int64)
+        self.hov = arr(lambda g: g.site.hov_lane or -1, np.int64)
+        self.rec_start = np.array([x.rec_start for x in ws], np.int64)
         self.exit_deadline = arr(lambda g: g.exit_deadline)
         self.lane_end = np.stack([x.g.lane_end for x in ws]).ravel()  # [w * MAX_LANES + lane]
         self.centre = np.stack([x.g.centre for x in ws]).ravel()
@@ -322,7 +351,7 @@ class Simulation:
                     continue
                 mine = self.S[F_W] == x.w
                 first = self.S[F_FIRST, mine]
-                if step >= x.max_steps or not ((first >= x.rec_start) & (first < x.rec_end)).any():
+                if step >= x.max_steps or not ((first >= 0) & (first < x.rec_end)).any():
                     x.done = True
                     x.stats["steps"] = step
                     self.S = self.S[:, ~mine]
@@ -351,9 +380,11 @@ class Simulation:
         tfac = np.array([x.tfac[min(step, x.max_steps)] for x in self.worlds])[w]
         bw = np.minimum(np.maximum((y - (self.L[w] + BOTTLENECK_START_M)) / BOTTLENECK_RAMP_M, 0.0), 1.0)
         vmax = np.array([x.period.v_max for x in self.worlds])[w]
-        v0 = np.minimum(np.minimum(S[F_V0], vmax), vcap + (1.0 - bw) * 60.0)
+        v0 = np.minimum(np.minimum(S[F_V0], vmax * S[F_VF]), vcap + (1.0 - bw) * 60.0)
         v0 = np.where(lane == self.off[w], np.minimum(v0, V_OFF_RAMP), v0)
         T = S[F_T] * (1.0 + bw * (tfac - 1.0))
+        # I-80's lane 1 is an HOV lane: it carries 24.7 % of the entering vehicles (facts §2.2) at shorter gaps.
+        T = np.where(lane == self.hov[w], T * HOV_TIME_GAP_FACTOR, T)
         s0, a, b = S[F_S0], S[F_A], S[F_B]
 
         # Occupancy entries: every vehicle in its (target) lane; lane changers also in their origin lane; a
@@ -415,6 +446,16 @@ class Simulation:
         acc = acc_vs(np.arange(n), lead_e[:n], lane)
         if len(lc_idx):
             acc[lc_idx] = np.minimum(acc[lc_idx], acc_vs(lc_idx, lead_e[n:n2], elane[n:n2]))
+        # Driver-internal variability: an AR(1) acceleration noise per driver (correlation time ACC_NOISE_TAU_S),
+        # drawn from a hash of (vehicle, step) so that a world's run does not depend on the others.
+        # It is updated every NOISE_EVERY steps (the hashes are a noticeable share of a step's work).
+        if step % NOISE_EVERY == 0:
+            u1 = _uniform_hash(S[F_HASH], step, 7)
+            u2 = _uniform_hash(S[F_HASH], step, 8)
+            xi = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+            rho = np.exp(-NOISE_EVERY * DT / ACC_NOISE_TAU_S)
+            S[F_NOISE] = rho * S[F_NOISE] + np.sqrt(1.0 - rho * rho) * xi
+        acc = acc + ACC_NOISE_SD * S[F_NOISE] * np.minimum(v / 2.0, 1.0)
 
         # ---- lane changes (MOBIL), once a second ----
         if step % LC_EVERY == 0:
@@ -429,6 +470,10 @@ class Simulation:
         if fresh.any():
             S[F_FIRST, fresh] = step
             self.firsts.append((w[fresh], S[F_ID, fresh].astype(np.int64), step))
+        # Rows are kept from the recording window's first frame on: vehicles already on the section then are
+        # recorded from that frame (as in the real files), those that entered during the warm-up and left
+        # before it are not.
+        rec &= step >= self.rec_start[w]
 
         # ---- longitudinal update (ballistic), never through the leader ----
         v_new = v + acc * DT
@@ -589,11 +634,16 @@ class Simulation:
             safe = (gap_f > s_min + close_f) & (gap_b > s_min + close_b) & (a_nf_new > -b_safe) & (a_self_new > -b_safe)
             p_eff = np.where(mand, 0.1, pol[ci])
             incentive = a_self_new - acc[ci] + p_eff * (d_nf + d_of)
+            # A ramp vehicle takes the first safe gap (facts §2.2: I-80 merges roll in at ~3.6 m/s), whatever
+            # the target lane's speed.
+            incentive = np.where(lc_ == ramp, np.maximum(incentive, 0.0), incentive)
+            # Moving left pays (faster lanes; facts: about 3.5 left for each right change among lanes 1-5).
+            incentive = incentive + np.where(d < 0, LEFT_BIAS, -LEFT_BIAS)
             # Through traffic entering the auxiliary lane pays a penalty (it must leave again).
-            incentive = np.where((tgt == aux) & ~ex, incentive - 0.6, incentive)
+            incentive = np.where((tgt == aux) & ~ex, incentive - AUX_PENALTY, incentive)
             u = _uniform_hash(S[F_HASH, ci], step, k)
-            noise = 0.12 * np.log(u / (1.0 - u))
-            score = incentive + urg - np.where(mand, 0.0, 1.6) + noise
+            noise = LC_NOISE * np.log(u / (1.0 - u))
+            score = incentive + urg - np.where(mand, 0.0, LC_THRESHOLD) + noise
             ok = valid & safe & (score > 0.0)
             better = ok & (score > best_score)
             best_score = np.where(better, score, best_score)
@@ -601,7 +651,9 @@ class Simulation:
             best_tgt = np.where(better, tgt, best_tgt)
             mand_best = np.where(better, mand, mand_best)
             # Mandatory, no acceptable gap, deadline near: nose in if the vehicle behind there can still stop.
-            nose = valid & mand & ~safe & (dist < 150.0) & (gap_f > 0.5) & (gap_b > 1.0 + v_f * v_f / 6.0)
+            # On-ramp vehicles nose in anywhere in the merge zone (the zipper of a congested merge).
+            near = (dist < 150.0) | (lc_ == ramp)
+            nose = valid & mand & ~safe & near & (gap_f > 0.5) & (gap_b > 1.0 + v_f * v_f / 6.0)
             wish_lane = np.where(nose, tgt, wish_lane)
         go = best_dir != 0
         S[F_WISH, cand] = np.where(go, 0, wish_lane)
@@ -619,7 +671,11 @@ class Simulation:
         ci, tgt, mand_go = ci[~conflict], tgt[~conflict], mand_go[~conflict]
         if not len(ci):
             return
-        dur = np.clip(LC_BASE_S * S[F_LCS, ci] * np.where(mand_go, 0.8, 1.0), 2.0, 7.0)
+        # Log-normal and speed dependent (facts §4.1 [S20]): a driver factor and one per change, longer when slow.
+        ue = _uniform_hash(S[F_HASH, ci], step, 9)
+        z = np.sqrt(2.0) * _erfinv(2.0 * ue - 1.0)
+        slow = 1.0 + 0.35 * np.clip(1.0 - v[ci] / 12.0, 0.0, 1.0)
+        dur = np.clip(LC_BASE_S * S[F_LCS, ci] * slow * np.exp(0.25 * z) * np.where(mand_go, 0.8, 1.0), 1.5, 10.0)
         S[F_LCO, ci] = lane[ci]
         S[F_LANE, ci] = tgt
         S[F_LC, ci] = 1

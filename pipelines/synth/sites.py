@@ -50,7 +50,12 @@ class Period:
     """Scales the drivers' IDM time gap T (facts §5 population mean 1.29 s on US-101; 1.02 s reaches its
     2,068 veh/h/lane): with the bottleneck's capacity it sets the congested speed in the section."""
     v_max: float = 30.0
-    """Cap on the drivers' desired speed, m/s (US-101 p1's fastest stretch runs at 17-20 m/s, facts §2.2)."""
+    """Cap on the drivers' desired speed, m/s (US-101 p1's fastest stretch runs at 17-20 m/s, facts §2.2); each
+    driver's own cap is a share of it (pipelines.synth.sim: heterogeneous desired speeds)."""
+    wave_amp: float = 0.0
+    """Amplitude of the stop-and-go swing of the bottleneck's speed cap, m/s (0: none)."""
+    wave_period_s: float = 180.0
+    """Main period of that swing, s."""
 
     @property
     def first_global_ms(self) -> int:
@@ -106,6 +111,8 @@ class Site:
     origin_ft: tuple[float, float]
     """State Plane position (X, Y) of Local (0, 0)."""
     periods: tuple[Period, ...] = field(default_factory=tuple)
+    hov_lane: int | None = None
+    """I-80: lane 1, the HOV lane (facts §1.2)."""
 
     @property
     def lanes(self) -> tuple[int, ...]:
@@ -120,11 +127,11 @@ class Site:
 
 
 def _period(site: str, index: int, nominal: datetime, lead_s: float, first_frame: int, demand, ramp, bn, trucks,
-            tgf: float = 1.0, v_max: float = 30.0):
+            tgf: float = 1.0, v_max: float = 30.0, wave: tuple[float, float] = (0.0, 180.0)):
     dataset_id = [k for k, (loc, _, _) in DATASETS.items() if loc == site][index]
     _, label, file_name = DATASETS[dataset_id]
     return Period(index, dataset_id, label, file_name, nominal, lead_s, first_frame, tuple(demand), ramp, bn, trucks,
-                  tgf, v_max)
+                  tgf, v_max, *wave)
 
 
 def _origin(local_xy: tuple[float, float], global_xy: tuple[float, float], heading_deg: float) -> tuple[float, float]:
@@ -158,8 +165,8 @@ US101 = Site(
     ramp_target_lane=6,
     off_lane=8,
     off_span_ft=(1300.0, 1760.0),
-    exit_share=0.05,
-    ramp_exit_share=0.2,
+    exit_share=0.07,
+    ramp_exit_share=0.6,
     entry_lane_shares=(0.21, 0.21, 0.2, 0.19, 0.19),
     heading_deg=-38.0,
     origin_ft=(6451137.641, 1873344.962),
@@ -205,12 +212,13 @@ I80 = Site(
     periods=(
         # p1 (16:00) is the transition, p2-p3 (17:00-17:30) full stop-and-go congestion (facts §2.2).
         _period("i-80", 0, _pdt(2005, 4, 13, 16, 0), 63.9, 12, (2.3, 2.3, 2.3), 0.26,
-                ((0, 12.0, 1.15), (900, 11.0, 1.2)), 0.047, 1.2, 24.0),
+                ((0, 10.0, 1.15), (900, 9.5, 1.2)), 0.047, 1.2, 24.0, (3.0, 240.0)),
         _period("i-80", 1, _pdt(2005, 4, 13, 17, 0), 30.4, 27, (2.2, 2.2, 2.2), 0.3,
-                ((0, 11.0, 1.27), (900, 10.0, 1.3)), 0.038, 1.2, 24.0),
+                ((0, 8.0, 1.0), (900, 7.5, 1.0)), 0.038, 1.2, 24.0, (6.0, 200.0)),
         _period("i-80", 2, _pdt(2005, 4, 13, 17, 15), 45.0, 1813, (2.2, 2.2, 2.2), 0.3,
-                ((0, 10.0, 1.3), (900, 10.0, 1.33)), 0.027, 1.2, 24.0),
+                ((0, 7.0, 1.05), (900, 6.5, 1.05)), 0.027, 1.2, 24.0, (6.0, 200.0)),
     ),
+    hov_lane=1,
 )
 
 

@@ -15,13 +15,21 @@
 
 Every writer is lossless: the frames are rounded to the decimals written (pipelines.synth.frame), so parsing any
 of the three layouts gives back exactly the same values.
+
+The combined CSV can also carry the real export's disorder (:class:`Disorder`, what ``ngsim synth --format
+datagov-csv`` writes): rows not sorted, vehicles interleaved, runs of a vehicle's frames in descending order (as
+in the Peachtree sample, ``shared/data/ngsim/SOURCES.md``), and on US-101 exact duplicate rows at the real
+export's rate (facts §0: 517,071 of 2,400,000 rows, 21.5 %; none on I-80). The multiset of distinct rows is
+unchanged, so the ingest plus the staging dedup give exactly the rows of the ordered files.
 """
 
 from __future__ import annotations
 
 import shutil
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
 from schemas.raw import DATAGOV_HEADER, FHWA_HEADER
@@ -34,6 +42,8 @@ DECIMALS = {"local_x": 3, "local_y": 3, "global_x": 3, "global_y": 3, "v_length"
 TXT_WIDTH = {"vehicle_id": 6, "frame_id": 6, "total_frames": 6, "global_time": 14, "local_x": 9, "local_y": 10,
              "global_x": 13, "global_y": 13, "v_length": 6, "v_width": 6, "v_class": 3, "v_vel": 7, "v_acc": 7,
              "lane_id": 3, "preceding": 6, "following": 6, "space_headway": 9, "time_headway": 9}
+FORMATS = ("fhwa-txt", "fhwa-csv", "datagov-csv")
+"""The layouts `ngsim synth --format` writes."""
 THOUSANDS_COLUMNS = ("total_frames", "preceding", "following", "space_headway", "time_headway")
 COLUMNS = list(TXT_WIDTH)
 
@@ -126,8 +136,69 @@ def datagov_text(df: pl.DataFrame, location: str) -> pl.DataFrame:
     return df.select(out)
 
 
-def write_datagov_part(df: pl.DataFrame, location: str, path: Path) -> Path:
-    """One period's rows of the combined CSV, without BOM and header (see join_datagov_parts)."""
+US101_DUPLICATE_SHARE = 517_071 / 2_400_000
+"""Share of the real US-101 combined-CSV rows that are exact duplicates of another row (facts §0)."""
+
+
+@dataclass(frozen=True)
+class Disorder:
+    """The real combined export's row order and duplicates, drawn from `seed` (see the module docstring)."""
+
+    seed: int
+    run_frames: float = 150.0
+    """Mean length of a run of one vehicle's consecutive frames written together."""
+    descending_share: float = 0.25
+    """Share of the runs written with descending frames."""
+    jitter_frames: int = 600
+    """Runs are ordered by their first frame plus a uniform jitter of up to this many frames (interleaving)."""
+    duplicate_share: dict | None = None
+    """Location -> share of the written rows that are exact duplicates (default: US-101's real share)."""
+
+    def shares(self) -> dict:
+        return self.duplicate_share if self.duplicate_share is not None else {"us-101": US101_DUPLICATE_SHARE}
+
+    def settings(self) -> dict:
+        return asdict(self) | {"duplicate_share": self.shares()}
+
+    def order(self, df: pl.DataFrame, location: str, part: int) -> np.ndarray:
+        """Row indices of `df` (sorted by vehicle then frame) in the written order, duplicates included."""
+        n = df.height
+        if n == 0:
+            return np.zeros(0, np.int64)
+        rng = np.random.default_rng([self.seed, part, 11])
+        vid = df["vehicle_id"].to_numpy()
+        frame = df["frame_id"].to_numpy().astype(np.int64)
+        cut = np.r_[True, vid[1:] != vid[:-1]] | (rng.random(n) < 1.0 / self.run_frames)
+        run = np.cumsum(cut) - 1
+        starts = np.flatnonzero(cut)
+        n_runs = len(starts)
+        lengths = np.diff(np.r_[starts, n])
+        pos = np.arange(n) - starts[run]
+        desc = rng.random(n_runs) < self.descending_share
+        within = np.where(desc[run], lengths[run] - 1 - pos, pos)
+        key = frame[starts] + rng.integers(-self.jitter_frames, self.jitter_frames + 1, n_runs)
+        rows, keys, inner = [np.arange(n)], [key[run]], [within]
+        dup = self.shares().get(location, 0.0)
+        if dup > 0:
+            # extra copies d per original row: d / (1 + d) of the written rows are duplicates
+            pick = rng.random(n_runs) < dup / (1.0 - dup)
+            extra = np.flatnonzero(pick[run])
+            key2 = frame[starts] + rng.integers(-self.jitter_frames, self.jitter_frames + 1, n_runs)
+            rows.append(extra)
+            keys.append(key2[run[extra]])
+            inner.append(within[extra])
+        rows_a, keys_a, inner_a = np.concatenate(rows), np.concatenate(keys), np.concatenate(inner)
+        runs_a = run[rows_a] + np.where(np.arange(len(rows_a)) >= n, n_runs, 0)  # a copy is a run of its own
+        o = np.lexsort((inner_a, runs_a, keys_a))
+        return rows_a[o]
+
+
+def write_datagov_part(df: pl.DataFrame, location: str, path: Path, disorder: Disorder | None = None,
+                       part: int = 0) -> Path:
+    """One period's rows of the combined CSV, without BOM and header (see join_datagov_parts); in the order of
+    `disorder` (part: the period's index, so that each period draws its own disorder) or as given."""
+    if disorder is not None:
+        df = df[disorder.order(df, location, part)]
     with open(path, "wb") as fh:
         for _, part in _chunks(df):
             if part.height:
@@ -147,9 +218,10 @@ def join_datagov_parts(parts: list[Path], path: Path) -> Path:
     return path
 
 
-def write_datagov_csv(parts: list[tuple[pl.DataFrame, str]], path: Path) -> Path:
-    """The combined CSV: BOM, header, then each (frame, location) part back to back, CRLF line ends."""
+def write_datagov_csv(parts: list[tuple[pl.DataFrame, str]], path: Path, disorder: Disorder | None = None) -> Path:
+    """The combined CSV: BOM, header, then each (frame, location) part back to back, CRLF line ends; with the real
+    export's disorder and duplicates if `disorder` is given."""
     tmp = []
     for i, (df, location) in enumerate(parts):
-        tmp.append(write_datagov_part(df, location, path.with_name(f".{path.name}.part{i}")))
+        tmp.append(write_datagov_part(df, location, path.with_name(f".{path.name}.part{i}"), disorder, i))
     return join_datagov_parts(tmp, path)

@@ -144,9 +144,12 @@ def test_frames_contiguous_and_ids(clean):
         # Vehicle_ID 1..N, ascending by entry time
         assert per["vehicle_id"].to_list() == list(range(1, per.height + 1))
         assert per["f0"].is_sorted()
-        # reference preprocessing needs >= 31 frames; almost every vehicle has hundreds
-        assert (per["n"] >= 31).mean() >= 0.99
-        assert per["n"].median() >= 200
+        # reference preprocessing needs >= 31 frames; almost every vehicle that enters during the window has
+        # hundreds (those on the section when it opens are recorded from its first frame, facts §0 / issue 10)
+        entered = per.filter(pl.col("f0") > per["f0"].min())
+        assert (entered["n"] >= 31).mean() >= 0.99
+        assert entered["n"].median() >= 200
+        assert (per["f0"] == per["f0"].min()).sum() >= 50, "vehicles already on the section are recorded"
 
 
 def test_global_time_and_periods(clean):
@@ -199,22 +202,43 @@ def test_velocity_and_acceleration_match_positions(clean, noisy):
         assert err.quantile(0.99) <= 0.5 and err.max() <= 3.0, (site, err.max())
         acc = s.drop_nulls("dv")
         assert ((acc["dv"] - acc["v_acc"]).abs() <= 0.11).mean() >= 0.99
-    # with NGSIM-size noise the 1-s average speed still matches
-    s = noisy.with_columns(dy=(pl.col("local_y").shift(-10) - pl.col("local_y")).over("vehicle_id"),
-                           vm=pl.col("v_vel").rolling_mean(11).shift(-10).over("vehicle_id")).drop_nulls(["dy", "vm"])
-    assert (s["dy"] - s["vm"]).abs().quantile(0.99) <= 1.0
+    # with the measurement errors on, v_Vel is a staircase of the recorded displacement (held 3 frames) and v_Acc
+    # saturates at +-11.2 ft/s² (facts §0), while the 1-s average speed still matches the recorded positions
+    s = noisy.sort("vehicle_id", "frame_id").with_columns(
+        dy=(pl.col("local_y").shift(-10) - pl.col("local_y")).over("vehicle_id"),
+        vm=pl.col("v_vel").rolling_mean(10).shift(-9).over("vehicle_id"),
+        step=(pl.col("v_vel") != pl.col("v_vel").shift(1)).over("vehicle_id")).drop_nulls(["dy", "vm"])
+    assert (s["dy"] - s["vm"]).abs().quantile(0.99) <= 2.0
+    assert 0.2 <= s["step"].mean() <= 0.36
+    assert noisy["v_acc"].abs().max() == 11.2 and (noisy["v_acc"].abs() == 11.2).mean() < 0.2
+    assert noisy["v_vel"].min() >= 0
 
 
-def test_position_noise_magnitude():
+def _flicker(df: pl.DataFrame) -> int:
+    t = df.sort("vehicle_id", "frame_id").select(
+        "lane_id", p=pl.col("lane_id").shift(1).over("vehicle_id"), n=pl.col("lane_id").shift(-1).over("vehicle_id"))
+    return t.filter((pl.col("p") == pl.col("n")) & (pl.col("lane_id") != pl.col("p"))).height
+
+
+def test_measurement_errors():
     a = simulate_period("us-101", 2, 0.3, 3, noise_ft=0.0)
-    b = simulate_period("us-101", 2, 0.3, 3, noise_ft=0.15)
-    d = (b["local_y"] - a["local_y"]).to_numpy()
-    assert a.select(pl.exclude("local_x", "local_y", "global_x", "global_y", "preceding", "following",
-                               "space_headway", "time_headway")).equals(
-        b.select(pl.exclude("local_x", "local_y", "global_x", "global_y", "preceding", "following",
-                            "space_headway", "time_headway")))
-    assert 0.12 <= d.std() <= 0.18  # a few cm (0.15 ft = 4.6 cm)
-    assert np.abs(d).max() < 1.5
+    b = simulate_period("us-101", 2, 0.3, 3)
+    keep = ["vehicle_id", "frame_id", "total_frames", "global_time", "v_length", "v_width", "v_class"]
+    assert a.select(keep).equals(b.select(keep))
+    d = b.select("vehicle_id", d=pl.col("local_y") - a["local_y"])
+    # a constant per-vehicle offset (the detected front edge) plus a correlated, heavy-tailed error
+    d = d.with_columns(e=pl.col("d") - pl.col("d").mean().over("vehicle_id"))
+    e = d["e"].to_numpy()
+    same = d["vehicle_id"].to_numpy()[1:] == d["vehicle_id"].to_numpy()[:-1]
+    lag1 = np.corrcoef(e[:-1][same], e[1:][same])[0, 1]
+    kurt = ((e - e.mean()) ** 4).mean() / e.var() ** 2
+    assert 0.5 <= lag1 < 0.99, lag1
+    assert kurt > 3.5, kurt
+    assert 0.2 <= e.std() <= 1.0 and np.abs(d["d"].to_numpy()).max() < 12.0
+    # Lane_ID comes from the recorded lateral position: it flickers near lane lines, the exact one never does
+    assert _flicker(a) == 0 and _flicker(b) > 0
+    # switched off, v_Vel/v_Acc are the simulated ones (exact); on, they are derived from the noisy positions
+    assert not a["v_vel"].equals(b["v_vel"])
 
 
 def test_vehicle_mix(clean):

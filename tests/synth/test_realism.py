@@ -1,0 +1,165 @@
+"""The calibrated traffic on a CI-short run, the combined CSV's real-export disorder, and the provenance sidecar.
+
+The bands here are wider than bench/realism.py's (the facts bands), because a 3-minute run of two periods is a
+small sample of a 15-minute file; each test names its tolerance. Facts: ``shared/spec/ngsim-traffic-facts.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+
+import duckdb
+import numpy as np
+import polars as pl
+import pytest
+
+from pipelines.ingest import ingest_folder, list_raw_files
+from pipelines.synth import realism, writers
+from pipelines.synth.api import period_seed, simulate_periods
+from pipelines.synth.cli import SIDECAR, run_dataset
+from pipelines.synth.sim import SIM_VERSION
+
+JOBS = [("us-101", 0), ("i-80", 1)]
+MINUTES = 3.0
+
+
+@pytest.fixture(scope="module")
+def frames() -> dict[str, pl.DataFrame]:
+    out = simulate_periods([(s, p, period_seed(0, s, p)) for s, p in JOBS], MINUTES)
+    return {s: df for (s, _), df in zip(JOBS, out)}
+
+
+def _value(results, name):
+    return next(r.value for r in results if r.target.name == name)
+
+
+def test_speeds_and_densities(frames):
+    # facts §2.1/§2.2; tolerance: speeds ±20 % (the facts band is ±10 %), densities ±35 %
+    us = realism.period_results(frames["us-101"], "us-101", 0)
+    i80 = realism.period_results(frames["i-80"], "i-80", 1)
+    assert 11.8 * 0.8 <= _value(us, "space-mean speed") <= 11.8 * 1.2
+    assert 6.0 * 0.8 <= _value(i80, "space-mean speed") <= 6.0 * 1.2
+    assert 39 * 0.65 <= _value(us, "density") <= 39 * 1.35
+    assert 52 * 0.65 <= _value(i80, "density") <= 52 * 1.35
+
+
+def test_i80_stop_and_go(frames):
+    # facts §2.2: downstream 30-s speeds over 0.9-10.1 m/s in 17:00-17:30; here: below 3.5 and above 7 m/s
+    df = frames["i-80"]
+    v = realism.binned_speeds(df, 1650 - 100 / 0.3048, 1650, 30.0)
+    assert len(v) >= 5
+    assert v.min() < 3.5 and v.max() > 7.0, v
+
+
+def test_lane_changes(frames):
+    us = realism.period_results(frames["us-101"], "us-101", 0)
+    i80 = realism.period_results(frames["i-80"], "i-80", 1)
+    # facts §4.1 ≈0.6 per vehicle-km (tolerance ±50 %); more left than right changes (issue 10: ≈3.5)
+    assert 0.3 <= _value(us, "lane changes per vehicle-km (lanes 1-6)") <= 0.9
+    assert _value(us, "left:right ratio, changes among lanes 1-5") >= 1.3
+    assert _value(i80, "left:right ratio, changes among lanes 1-5") >= 1.3
+    # I-80 has discretionary changes between its through lanes (the old engine had almost none)
+    assert _value(i80, "discretionary changes (lanes 1-5) per vehicle-km") >= 0.08
+    # facts §4.1: ~483 one-sample flickers per million rows in US-101 p1 (tolerance: 150-1,000)
+    assert 150 <= _value(us, "one-sample Lane_ID flicker per million rows") <= 1000
+
+
+def test_gaps_and_spacing(frames):
+    us = realism.period_results(frames["us-101"], "us-101", 0)
+    # facts §4.3 net time-gap medians by speed bin (tolerance ±30 %) and standstill spacing ≈5.6 m (CI 4.3-6.6,
+    # widened to 4.0-7.2)
+    for lo, hi, (_, q50, _) in realism.TIME_GAP_BINS[1:]:
+        name = f"net time gap p50, {lo}-{hi} m/s"
+        got = [r.value for r in us if r.target.name == name]
+        if got:
+            assert q50 * 0.7 <= got[0] <= q50 * 1.3, (name, got[0])
+    for site, p in JOBS:
+        sp = realism.standstill_spacing(frames[site])
+        assert 4.0 <= sp <= 7.2, (site, sp)
+
+
+def test_i80_entry_lanes(frames):
+    # facts §2.2: lane 1 (HOV) takes 24.7 % of the entering vehicles (tolerance 17-32 %)
+    first = realism.first_rows(frames["i-80"]).filter((pl.col("local_y") < 60) & (pl.col("lane_id") <= 6))
+    assert 0.17 <= (first["lane_id"] == 1).mean() <= 0.32
+
+
+def test_measurement_error_statistics(frames):
+    # facts §4.3: 8.99 % of US-101 records above 3 m/s² (tolerance 5-14 %); I-80 jerk above 15 m/s³ in 22.8 %
+    # (tolerance 14-32 %)
+    us = realism.acceleration_stats(frames["us-101"])
+    i80 = realism.acceleration_stats(frames["i-80"])
+    assert 0.05 <= us["acc_over_3"] <= 0.14, us
+    assert 0.14 <= i80["jerk_over_15"] <= 0.32, i80
+    # occasional overlaps, never many
+    for site, _ in JOBS:
+        assert realism.overlap_share(frames[site]) < 0.01
+
+
+def test_vehicles_on_the_section_at_the_start_are_recorded(frames):
+    for site, df in frames.items():
+        f0 = df["frame_id"].min()
+        at_start = df.filter(pl.col("frame_id") == f0)
+        # the section is full in its first frame (facts §2.1: ~124-158 vehicles per frame on average)
+        assert at_start.height >= 80, (site, at_start.height)
+        assert at_start["local_y"].max() > 1000
+
+
+def _raw_rows(db) -> pl.DataFrame:
+    with duckdb.connect(str(db), read_only=True) as con:
+        return con.sql("select * exclude (source_file, line_number) from raw.trajectories").pl()
+
+
+def test_combined_csv_disorder_ingests_to_the_same_rows(tmp_path):
+    frames = simulate_periods([(s, p, period_seed(5, s, p)) for s, p in [("us-101", 1), ("i-80", 0)]], 0.1)
+    parts = [(frames[0], "us-101"), (frames[1], "i-80")]
+    ordered, messy = tmp_path / "ordered", tmp_path / "messy"
+    ordered.mkdir()
+    messy.mkdir()
+    writers.write_datagov_csv(parts, ordered / writers.DATAGOV_FILE)
+    writers.write_datagov_csv(parts, messy / writers.DATAGOV_FILE, writers.Disorder(seed=5))
+    ingest_folder(ordered, tmp_path / "a.duckdb")
+    ingest_folder(messy, tmp_path / "b.duckdb")
+    a, b = _raw_rows(tmp_path / "a.duckdb"), _raw_rows(tmp_path / "b.duckdb")
+    key = ["dataset_id", "vehicle_id", "frame_id"]
+    # the same distinct rows (the staging dedup removes exact duplicates, README "Deviations")
+    assert a.height == sum(df.height for df, _ in parts) and a.n_unique() == a.height
+    assert b.unique().sort(key).equals(a.sort(key))
+    # exact duplicates on US-101 at the real export's share (facts §0: 21.5 %), none on I-80
+    us = b.filter(pl.col("location") == "us-101")
+    dup_share = 1 - us.n_unique() / us.height
+    assert abs(dup_share - writers.US101_DUPLICATE_SHARE) < 0.04, dup_share
+    i80 = b.filter(pl.col("location") == "i-80")
+    assert i80.n_unique() == i80.height
+    # rows as written: not sorted, vehicles interleaved, a vehicle's frames sometimes descending
+    text = (messy / writers.DATAGOV_FILE).read_text(encoding="utf-8-sig").splitlines()[1:]
+    rows = list(csv.reader(text))
+    vid = np.array([int(r[0]) for r in rows])
+    frame = np.array([int(r[1]) for r in rows])
+    same = vid[1:] == vid[:-1]
+    assert (vid[1:] != vid[:-1]).sum() > 10 * len(np.unique(vid)) * 0.2  # interleaved: many vehicle switches
+    assert ((frame[1:] == frame[:-1] - 1) & same).sum() > 1000  # descending runs
+    assert ((frame[1:] == frame[:-1] + 1) & same).sum() > 1000  # and ascending ones
+    # deterministic for the seed, different for another
+    again = tmp_path / "again.csv"
+    writers.write_datagov_csv(parts, again, writers.Disorder(seed=5))
+    assert again.read_bytes() == (messy / writers.DATAGOV_FILE).read_bytes()
+    other = tmp_path / "other.csv"
+    writers.write_datagov_csv(parts, other, writers.Disorder(seed=6))
+    assert other.read_bytes() != again.read_bytes()
+
+
+def test_sidecar(tmp_path):
+    paths, _ = run_dataset(tmp_path, seed=2, minutes=0.05, fmt="fhwa-csv", noise_ft=0.0, workers=1)
+    side = tmp_path / SIDECAR
+    rec = json.loads(side.read_text())
+    assert rec["generator"] == "ngsim synth" and rec["version"] == SIM_VERSION
+    assert rec["seed"] == 2 and rec["minutes"] == 0.05 and rec["format"] == "fhwa-csv"
+    assert rec["noise"]["noise_ft"] == 0.0 and rec["noise"]["on"] is False
+    assert rec["files"] == {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
+    assert len(rec["files"]) == 6
+    # hidden: the ingest does not take it for raw data, and no temporary file is left behind
+    assert side not in list_raw_files(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([SIDECAR] + [p.name for p in paths])
