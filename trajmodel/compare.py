@@ -84,6 +84,8 @@ def _write(warehouse_dir: Path, rows: list[dict], protocol: str) -> dict:
     stem.with_suffix(".md").write_text("\n".join(md) + "\n" + note)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     draw_rmse(ax, rows, protocol)
+    measured = sorted({r["data"].split(", data_version")[0] for r in rows if r["source"] == "measured"})
+    fig.text(0.01, -0.02, "measured on: " + ("; ".join(measured) or "no run yet"), fontsize=6, va="top", wrap=True)
     fig.savefig(stem.with_suffix(".png"), dpi=120, bbox_inches="tight")
     plt.close(fig)
     return {"csv": str(stem.with_suffix(".csv")), "md": str(stem.with_suffix(".md")), "png": str(stem.with_suffix(".png"))}
@@ -103,7 +105,8 @@ def draw_rmse(ax, rows: list[dict], protocol: str) -> list[str]:
             continue
         published = r["source"].startswith("published")
         style = ":" if in_ft else "--" if published else "-"
-        label = f"{r['model']} ({'published' if published else 'measured'}{', ft→m' if in_ft else ''})"
+        kind = "published" if published else "benchmark" if r["source"].startswith("benchmark") else "measured"
+        label = f"{r['model']} ({kind}{', ft→m' if in_ft else ''})"
         ax.plot([p[0] for p in pts], [p[1] for p in pts], style, marker="s" if published else "o", ms=3,
                 alpha=0.85 if published else 1.0, label=label)
     ax.set_yscale("log")

@@ -120,14 +120,21 @@ def _steps(stat) -> list[dict]:
     return []
 
 
-def _ci_lookup(bench: dict | None) -> dict[str, list]:
-    """model -> per-step (low, high) of its RMSE over all test samples, from the benchmark's ``models``."""
-    out: dict[str, list] = {}
+def benchmark_rows(bench: dict | None) -> list[dict]:
+    """One comparison row per benchmarked model: its RMSE over all test samples (mean over seeds) with the
+    benchmark's 95 % interval per step (``ci``: [(low, high), ...])."""
+    rows = []
     for model, entry in ((bench or {}).get("models") or {}).items():
-        steps = _steps((entry or {}).get("rmse", {}).get("all")) if isinstance(entry, dict) and isinstance(entry.get("rmse"), dict) else []
-        if steps and all(isinstance(s.get("low"), (int, float)) and isinstance(s.get("high"), (int, float)) for s in steps):
-            out[str(model)] = [(s["low"], s["high"]) for s in steps]
-    return out
+        rmse = entry.get("rmse") if isinstance(entry, dict) else None
+        steps = _steps(rmse.get("all")) if isinstance(rmse, dict) else []
+        if not steps:
+            continue
+        seeds = len((bench.get("runs") or {}).get(model) or [])
+        rows.append({"model": str(model), "source": f"benchmark, mean of {seeds} seed(s)", "unit": "m", "run_id": "",
+                     "data": f"{bench.get('data_source', '')}, data_version {bench.get('data_version', '')}, test "
+                             f"({bench.get('test_samples', '?')} samples)",
+                     "values": [s.get("value") for s in steps], "ci": [(s.get("low"), s.get("high")) for s in steps]})
+    return rows
 
 
 def _interval(s: dict) -> str:
@@ -153,27 +160,28 @@ def _provenance(manifest: dict, folder: Path) -> str:
     return body
 
 
-def _comparison(rows: list[dict], protocol: str, ci: dict[str, list]) -> str:
+def _comparison(rows: list[dict], protocol: str, method: str) -> str:
     cols = header(protocol)
     head = "".join(f"<th>{_e(c)}</th>" for c in ("model", "source", "data", "unit", *cols))
     body = []
     for r in rows:
         published = r["source"].startswith("published")
+        bounds = r.get("ci") or []
         cells = []
-        bounds = None if published else ci.get(r["model"])
         for i, v in enumerate(r["values"]):
-            text = _num(v)
-            if bounds and i < len(bounds) and isinstance(bounds[i], (list, tuple)) and len(bounds[i]) == 2:
-                text += f"<br><span class='note'>[{_num(bounds[i][0])}, {_num(bounds[i][1])}]</span>"
-            cells.append(f"<td class='num'>{text}</td>")
+            low, high = bounds[i] if i < len(bounds) else (None, None)
+            cells.append(f"<td class='num'>{_interval({'value': v, 'low': low, 'high': high})}</td>")
         source = "<span class='badge'>published, real NGSIM</span>" if published else _e(r["source"])
-        attrs = "class='published'" if published else f"data-model='{_e(r['model'])}' data-run='{_e(r['run_id'])}'"
+        attrs = ("class='published'" if published else
+                 f"data-benchmark-model='{_e(r['model'])}'" if "ci" in r else
+                 f"data-model='{_e(r['model'])}' data-run='{_e(r['run_id'])}'")
         body.append(f"<tr {attrs}><td>{_e(r['model'])}</td><td>{source}</td><td>{_e(r['data'])}</td>"
                     f"<td>{_e(r['unit'])}</td>{''.join(cells)}</tr>")
     note = ("RMSE in metres per horizon; rows in ft are the physics-notebook protocol (0.1 … 0.5 s steps, feet, raw "
             "10 Hz tracks, spec 4.6), not comparable with the others. Published rows are the papers' numbers on real "
-            "NGSIM US-101 + I-80 (trajmodel/published.py), not measured here.")
-    note += (" Brackets: 95 % confidence intervals from `trajmodel benchmark`." if ci else
+            "NGSIM US-101 + I-80 (trajmodel/published.py), not measured here. Measured rows: the latest evaluation of "
+            "each run in eval.results.")
+    note += (f" Benchmark rows: mean over seeds with the 95 % interval in brackets ({method})." if method else
              " No confidence intervals yet: `trajmodel benchmark` writes them.")
     return f"<table id='comparison-{protocol}'><tr>{head}</tr>{''.join(body)}</table><p class='note'>{_e(note)}</p>"
 
@@ -399,14 +407,15 @@ def build_report(warehouse_dir: Path, device: str = "auto") -> Path:
         # a run is compared under its own protocol (an STA run's 1 s value is not a CS-protocol result)
         rows = [r for r in compare_rows(wh, protocol, "test") if r["source"] != "measured" or r.get("protocol") == protocol]
         bench, why = read_benchmark(reports, protocol)
-        ci = _ci_lookup(bench)
         if protocol == "sta":
             sta_bench = (bench, why)
         measured = [r for r in rows if r["source"] == "measured"]
-        if protocol == "cs" and not measured:
+        if protocol == "cs" and not measured and bench is None:
             continue
+        n_pub = sum(r["source"].startswith("published") for r in rows)
+        rows = rows[:n_pub] + benchmark_rows(bench) + rows[n_pub:]
         title = "0.2 … 1.0 s (STA-LSTM protocol)" if protocol == "sta" else "1 … 5 s (CS-LSTM protocol)"
-        table = _comparison(rows, protocol, ci)
+        table = _comparison(rows, protocol, str((bench or {}).get("method") or ""))
         if not measured:
             table = _nodata("no evaluated run on test; run `trajmodel train-all` or `trajmodel evaluate`") + table
         sections.append((f"comparison-{protocol}", f"Comparison, {title}", table))
