@@ -18,6 +18,7 @@ import torch
 
 from trajmodel.data import open_split
 from trajmodel.evaluate import load_run_model
+from trajmodel.runs import NO_PROVENANCE, data_source
 from trajmodel.train import pick_device
 
 LATERAL = ["keep lane", "left change", "right change"]
@@ -56,7 +57,7 @@ def spatial_figure(res: dict):
     bar = fig.colorbar(im, ax=list(axes), shrink=0.9)
     bar.ax.axhline(UNIFORM_SPATIAL, color="k", lw=1.5)
     bar.set_label(f"mean weight, one scale for all panels (line: uniform 1/40 = {UNIFORM_SPATIAL:.3f})", fontsize=7)
-    fig.suptitle(f"{res['model']}: spatial attention on the 3x13 grid", fontsize=9)
+    fig.suptitle(f"{res['model']}: spatial attention on the 3x13 grid\n{res.get('data_source', NO_PROVENANCE)}", fontsize=8)
     return fig
 
 
@@ -64,7 +65,7 @@ def spatial_figure(res: dict):
 def collect(warehouse_dir: Path, run_id: str, split: str = "test", max_samples: int | None = 20000, device: str = "auto") -> dict:
     dev = pick_device(device)
     run, model = load_run_model(warehouse_dir, run_id, dev)
-    data, _ = open_split(warehouse_dir, split)
+    data, manifest = open_split(warehouse_dir, split)
     model.eval()
     parts: dict[str, list] = {"temporal": [], "spatial": [], "lateral": [], "longitudinal": [], "index": []}
     for batch in data.batches(1024, run["protocol"], max_samples=max_samples):
@@ -79,7 +80,7 @@ def collect(warehouse_dir: Path, run_id: str, split: str = "test", max_samples: 
         parts["longitudinal"].append(batch.lon.argmax(1).cpu().numpy())
         parts["index"].append(batch.index.cpu().numpy())
     res = {k: np.concatenate(v) for k, v in parts.items() if v}
-    res["model"], res["run_id"] = run["model"], run_id
+    res["model"], res["run_id"], res["data_source"] = run["model"], run_id, data_source(manifest)
     return res
 
 
@@ -110,7 +111,7 @@ def export(warehouse_dir: Path, run_id: str, split: str = "test", max_samples: i
         ax.axhline(1 / t.shape[1], color="grey", lw=1, ls=":", label=f"uniform 1/{t.shape[1]}")
         ax.set_xlabel("history step (0.2 s)")
         ax.set_ylabel("mean temporal attention weight")
-        ax.set_title(f"{res['model']}: temporal attention, last 6 of 16 steps", fontsize=9)
+        ax.set_title(f"{res['model']}: temporal attention, last 6 of 16 steps\n{res['data_source']}", fontsize=7)
         ax.legend(fontsize=7)
         fig.tight_layout()
         files["temporal_png"] = str(folder / f"attention-temporal-{split}.png")

@@ -209,11 +209,100 @@ def runs(warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folde
     """List the training runs of eval.runs."""
     from trajmodel.runs import all_runs
 
-    t = Table("run_id", "model", "protocol", "status", "epochs", "params", "data_version", "data")
-    for r in all_runs(warehouse):
-        t.add_row(r["run_id"], r["model"], r["protocol"], r["status"], f"{r['epochs_done']}/{r['epochs']}",
-                  f"{r['n_params']:,}", str(r["data_version"]), str(r["data_source"]))
+    t = Table("run_id", "model", "protocol", "status", "stopped by", "epochs", "params", "data_version")
+    rows = all_runs(warehouse)
+    for r in rows:
+        t.add_row(r["run_id"], r["model"], r["protocol"], r["status"], str(r.get("stop_reason") or ""),
+                  f"{r['epochs_done']}/{r['epochs']}", f"{r['n_params']:,}", str(r["data_version"]))
     console.print(t)
+    sources = {str(r["data_version"]): str(r["data_source"]) for r in rows}
+    for version, source in sources.items():  # where each data version came from (the manifest's provenance)
+        console.print(f"data_version {version}: {source}", soft_wrap=True, highlight=False)
+
+
+def _bench_config(warehouse, models, seeds, seed, protocol, budget, recipe, sample_set, test_every, n_boot, device):
+    from trajmodel.benchmark import ORDER, BenchmarkConfig
+
+    return BenchmarkConfig(warehouse=str(warehouse), models=[m for m in models.split(",") if m] or list(ORDER),
+                           seeds=seeds, seed=seed, protocol=protocol, budget_min=budget or None, recipe=recipe,
+                           sample_set=sample_set, test_every=test_every, n_boot=n_boot, device=device)
+
+
+def _print_table(title: str, head: list[str], rows: list[list[str]]) -> None:
+    t = Table(title=title, title_justify="left")
+    for i, c in enumerate(head):
+        t.add_column(c, justify="left" if i == 0 else "right", overflow="fold")
+    for r in rows:
+        t.add_row(*r)
+    console.print(t)
+
+
+DEFAULT_BUDGET_MIN = 12.0  # trajmodel.benchmark.DEFAULT_BUDGET_MIN (not imported here: the CLI starts fast)
+BUDGET_HELP = ("Minutes of training in total, split equally over the learned models' runs (models x seeds); "
+               "0: no limit (early stopping or the recipe's maximum epochs end each run).")
+
+
+@app.command()
+def benchmark(
+    warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
+    models: str = typer.Option("", help="Comma-separated models (default: cv and every learned model)."),
+    seeds: int = typer.Option(3, help="Training runs (seeds) per model."),
+    seed: int = typer.Option(0, help="First seed; runs use seed, seed + 1, ..."),
+    protocol: str = typer.Option("sta", help="sta: 5 steps to 1 s (STA-LSTM protocol); cs: 25 steps to 5 s (CS-LSTM)."),
+    budget: float = typer.Option(DEFAULT_BUDGET_MIN, help=BUDGET_HELP),
+    recipe: str = typer.Option("quick", help="quick (lr 1e-2, plateau decay, 5k-sample epochs) | reference (spec 6)."),
+    sample_set: str = typer.Option("all", help="all: the whole test split; sta-eval: without the batches of 128 that "
+                                              "have no neighbour (the STA-LSTM evaluation's set)."),
+    test_every: int = typer.Option(1, help="Score every N-th sample of the set (1: all)."),
+    n_boot: int = typer.Option(1000, help="Bootstrap replicates."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda"),
+    progress: bool = typer.Option(True, help="Show progress bars."),
+) -> None:
+    """Every model x seeds, trained until validation stops improving or the budget ends, scored on the test
+    split: RMSE with 95 % cluster-bootstrap intervals, ADE/FDE, NLL, maneuvers, paired differences to sta-lstm."""
+    from trajmodel.benchmark import describe, diff_table, main_table, maneuver_table, run_benchmark
+
+    try:
+        cfg = _bench_config(warehouse, models, seeds, seed, protocol, budget, recipe, sample_set, test_every, n_boot, device)
+        res = run_benchmark(cfg, progress=progress, log=console.print)
+    except _handled() as err:
+        _fail(err)
+    console.print(describe(res))
+    _print_table("RMSE (m) per horizon, mean over seeds [95 % CI]; ADE/FDE (m)", *main_table(res))
+    if res["baseline"]:
+        _print_table(f"paired differences to {res['baseline']} (m) [95 % CI]", *diff_table(res))
+    _print_table(f"RMSE (m) at {res['horizon_s'][-1]:g} s by maneuver [95 % CI]", *maneuver_table(res))
+    console.print("written: " + ", ".join(res["files"].values()))
+
+
+@app.command()
+def ablate(
+    warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
+    seeds: int = typer.Option(1, help="Training runs (seeds) per variant and for sta-lstm."),
+    seed: int = typer.Option(0, help="First seed."),
+    protocol: str = typer.Option("sta", help="sta | cs"),
+    budget: float = typer.Option(10.0, help="Minutes of training in total, split equally over all runs; 0: no limit."),
+    recipe: str = typer.Option("quick", help="quick | reference (as for benchmark)."),
+    sample_set: str = typer.Option("all", help="all | sta-eval (test set of the final comparison)."),
+    test_every: int = typer.Option(1, help="Score every N-th test sample (1: all)."),
+    n_boot: int = typer.Option(1000, help="Bootstrap replicates."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda"),
+    progress: bool = typer.Option(True, help="Show progress bars."),
+) -> None:
+    """Hybrid ablation (pool, grid, positional encoding, dropout, layers), selected on validation loss only,
+    then the selected variant against sta-lstm on test."""
+    from trajmodel.ablation import conclusion, run_ablation
+
+    try:
+        cfg = _bench_config(warehouse, "hybrid", seeds, seed, protocol, budget, recipe, sample_set, test_every, n_boot, device)
+        res = run_ablation(cfg, progress=progress, log=console.print)
+    except _handled() as err:
+        _fail(err)
+    rows = [[r["variant"], f"{r['val_loss']:.4f}", f"{r['val_loss_sd']:.4f}", r["runs"][0]["stop_reason"] or "",
+             "selected" if r["selected"] else ""] for r in res["variants"]]
+    _print_table("hybrid variants: best validation loss (ft^2), mean over seeds", ["variant", "val loss", "SD", "stopped by", ""], rows)
+    console.print(conclusion(res))
+    console.print("written: " + ", ".join(res["files"].values()))
 
 
 @app.command("train-all")

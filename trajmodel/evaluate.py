@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from trajmodel.data import STEP, SplitData, fut_len, open_split
+from trajmodel.losses import mixture_nll_per_step
 from trajmodel.metrics import FT_TO_M, StepErrors
 from trajmodel.models import build_model
 from trajmodel.runs import append_results, data_source, get_run, run_dir, utc_now
@@ -50,6 +51,65 @@ def score(model, data: SplitData, protocol: str, device, max_samples: int | None
         if model.probabilistic:
             acc.add_nll(*model.nll_per_step(batch))
     return acc
+
+
+def sta_eval_index(data: SplitData, batch_size: int = 128) -> torch.Tensor:
+    """The STA-LSTM evaluation's sample set: the split in order, cut into batches of ``batch_size``, without the
+    batches in which no sample has a kept neighbour (its collate returns -1 for them and evaluate.py skips them;
+    leilin-research/VTP@711a736:STA-LSTM/utils.py L148-149, evaluate.py L59; spec section 3)."""
+    has_nbr = (data.nbr_rows >= 0).any(1).cpu()
+    n = has_nbr.shape[0]
+    pad = (-n) % batch_size
+    keep = torch.cat([has_nbr, torch.zeros(pad, dtype=torch.bool)]).view(-1, batch_size).any(1)
+    return torch.arange(n)[keep.repeat_interleave(batch_size)[:n]]
+
+
+@torch.no_grad()
+def score_samples(model, data: SplitData, protocol: str, device, index: torch.Tensor, batch_size: int = 1024) -> dict:
+    """Per-sample errors of ``model`` on samples ``index`` (feet): ``sq`` (N, T) squared Euclidean error,
+    ``dist`` (N, T) Euclidean error, ``exists`` (N, T) whether the step exists (errors are 0 where it does not);
+    ``nll_sum``/``nll_count`` (T,) for probabilistic models (else None); for models with maneuver modes
+    (cs-lstm-m) ``min_dist`` (N, T) the errors of the mode with the smallest mean error over the sample's
+    existing steps (minADE) and ``min_final`` (N,) the smallest error at the sample's last step over the modes
+    (minFDE). The point prediction is ``model.predict``'s (cs-lstm-m: the most likely maneuver's mean, as the
+    reference evaluates it), computed here from the same six modes."""
+    model.eval()
+    t = fut_len(protocol)
+    n = index.shape[0]
+    sq = np.zeros((n, t), np.float64)
+    exists = np.zeros((n, t), bool)
+    multimodal = hasattr(model, "modes")
+    min_dist = np.zeros((n, t), np.float64) if multimodal else None
+    min_final = np.zeros(n, np.float64) if multimodal else None
+    nll_sum = np.zeros(t, np.float64) if model.probabilistic else None
+    nll_count = np.zeros(t, np.int64) if model.probabilistic else None
+    for start in range(0, n, batch_size):
+        batch = data.batch(index[start:start + batch_size], protocol).to(device)
+        m = batch.op_mask[..., 0]  # (T, B)
+        sl = slice(start, start + batch.size)
+        cols = torch.arange(batch.size, device=m.device)
+        if multimodal:
+            preds, lat_pred, lon_pred, weights = model.modes(batch)
+            stacked = torch.stack(preds, 0)[..., :2]  # (6, T, B, 2)
+            pred = stacked[lon_pred.argmax(1) * 3 + lat_pred.argmax(1), :, cols].permute(1, 0, 2)
+            mode_dist = ((stacked - batch.fut[None]) ** 2).sum(-1).sqrt() * m[None]  # (6, T, B)
+            pick = (mode_dist.sum(1) / m.sum(0).clamp(min=1)[None]).argmin(0)  # (B,) the minADE mode
+            min_dist[sl] = mode_dist[pick, :, cols].double().cpu().numpy()
+            last = (m.sum(0).long() - 1).clamp(min=0)  # (B,) the sample's last existing step
+            min_final[sl] = mode_dist[:, last, cols].min(0).values.double().cpu().numpy()
+            if model.probabilistic:
+                s_, c_ = mixture_nll_per_step(preds, weights, batch.fut, batch.op_mask)
+        else:
+            pred = model.predict(batch).pred[..., :2]
+            if model.probabilistic:
+                s_, c_ = model.nll_per_step(batch)
+        if model.probabilistic:
+            nll_sum += s_.double().cpu().numpy()
+            nll_count += c_.cpu().numpy().astype(np.int64)
+        sq[sl] = (((pred.double() - batch.fut.double()) ** 2).sum(-1) * m.double()).T.cpu().numpy()
+        exists[sl] = (m > 0).T.cpu().numpy()
+    return {"sq": sq, "dist": np.sqrt(sq), "exists": exists, "nll_sum": nll_sum, "nll_count": nll_count,
+            "min_dist": min_dist, "min_final": min_final}
 
 
 def load_run_model(warehouse_dir: Path, run_id: str, device="cpu"):

@@ -1,8 +1,9 @@
 """Training runs and evaluation results: ``warehouse/models/<run id>/`` and the ``eval`` schema of eval.duckdb.
 
-``eval.runs``: one row per training run (run_id, model, protocol, data_version, data_source, status
-'running' | 'finished', epochs, epochs_done, n_params, config JSON, created_utc, finished_utc, train_seconds,
-final_train_loss and final_val_loss in ft^2 (MSE) or NLL units, device).
+``eval.runs``: one row per training run (run_id, model, protocol, data_version, data_source (see
+:func:`data_source`), status 'running' | 'finished' | 'failed', epochs, epochs_done, n_params, config JSON,
+created_utc, finished_utc, train_seconds, final_train_loss and final_val_loss in ft^2 (MSE) or NLL units, device,
+stop_reason 'early_stop' | 'budget' | 'max_epochs' | 'failed', best_val_loss, best_step).
 ``eval.results``: one row per (evaluation, step): eval_id, run_id, model, split, protocol, step (1-based),
 horizon_s, rmse_m, rmse_ft, nll (NULL where the model is not probabilistic), count (samples having the step),
 n_samples, data_version, data_source, evaluated_utc.
@@ -25,8 +26,11 @@ create table if not exists runs (
     run_id varchar primary key, model varchar not null, protocol varchar not null, data_version varchar,
     data_source varchar, status varchar not null, epochs integer, epochs_done integer, n_params bigint,
     config varchar, created_utc timestamp, finished_utc timestamp, train_seconds double,
-    final_train_loss double, final_val_loss double, device varchar
+    final_train_loss double, final_val_loss double, device varchar, stop_reason varchar, best_val_loss double,
+    best_step bigint
 )"""
+# columns added after the first release: an eval.duckdb written before them gets them (NULL) on its next write
+RUNS_ADDED = {"stop_reason": "varchar", "best_val_loss": "double", "best_step": "bigint"}
 RESULTS_DDL = """
 create table if not exists results (
     eval_id varchar not null, run_id varchar not null, model varchar not null, split varchar not null,
@@ -37,6 +41,7 @@ create table if not exists results (
 RUN_FIELDS = [
     "run_id", "model", "protocol", "data_version", "data_source", "status", "epochs", "epochs_done", "n_params",
     "config", "created_utc", "finished_utc", "train_seconds", "final_train_loss", "final_val_loss", "device",
+    "stop_reason", "best_val_loss", "best_step",
 ]
 RESULT_FIELDS = [
     "eval_id", "run_id", "model", "split", "protocol", "step", "horizon_s", "rmse_m", "rmse_ft", "nll", "count",
@@ -60,21 +65,35 @@ def run_dir(warehouse_dir: Path, run_id: str) -> Path:
     return Warehouse(warehouse_dir).models_dir / run_id
 
 
+NO_PROVENANCE = "unknown (no provenance in manifest)"
+
+
+def _short_sha(sha) -> str:
+    return str(sha)[:12] if sha else "?"
+
+
 def data_source(manifest: dict) -> str:
-    """'simulator', 'real NGSIM' or 'unknown', from whatever provenance the split manifest carries."""
-    for key in ("source", "data_source", "raw_source"):
-        val = manifest.get(key)
-        if isinstance(val, str) and val:
-            return "simulator" if "sim" in val.lower() or "synth" in val.lower() else val
-    for key in ("simulated", "simulator", "synthetic"):
-        if key in manifest:
-            return "simulator" if manifest[key] else "real NGSIM"
-    raw = manifest.get("raw")
-    if isinstance(raw, dict):
-        return data_source(raw)
-    if isinstance(raw, list) and raw and isinstance(raw[0], dict):
-        return data_source(raw[0])
-    return "unknown"
+    """One line saying where the split's data came from, from the manifest's ``provenance`` record (written by
+    the publisher: ``{"source": "simulator" | "real", "simulator": {"seed", "minutes", "version"} | None,
+    "files": [{"name", "sha256", "bytes"}]}``): "simulator <version>, seed S, M min per file" or "real NGSIM,
+    N files (name sha256[:12], ...)"; :data:`NO_PROVENANCE` for warehouses published before the record existed."""
+    prov = manifest.get("provenance")
+    if not isinstance(prov, dict):
+        return NO_PROVENANCE
+    files = prov.get("files") or []
+    if prov.get("source") == "simulator":
+        sim = prov.get("simulator") or {}
+        return f"simulator {sim.get('version', '?')}, seed {sim.get('seed', '?')}, {sim.get('minutes', '?')} min per file"
+    if prov.get("source") == "real":
+        names = ", ".join(f"{f.get('name', '?')} sha256 {_short_sha(f.get('sha256'))}" for f in files)
+        return f"real NGSIM, {len(files)} file(s): {names}" if files else "real NGSIM (no files listed)"
+    return f"unknown (provenance source {prov.get('source')!r})"
+
+
+def provenance_files(manifest: dict) -> list[dict]:
+    """The raw files of the manifest's provenance record (name, sha256, bytes); [] without one."""
+    prov = manifest.get("provenance")
+    return list(prov.get("files") or []) if isinstance(prov, dict) else []
 
 
 def _connect(path: Path, read_only: bool = False) -> duckdb.DuckDBPyConnection:
@@ -91,6 +110,8 @@ def _connect(path: Path, read_only: bool = False) -> duckdb.DuckDBPyConnection:
 
 def _ensure(con: duckdb.DuckDBPyConnection) -> None:
     con.execute(RUNS_DDL)
+    for col, typ in RUNS_ADDED.items():
+        con.execute(f"alter table runs add column if not exists {col} {typ}")
     con.execute(RESULTS_DDL)
 
 

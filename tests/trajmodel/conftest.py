@@ -1,4 +1,5 @@
-"""Fixtures of the trajmodel tests: one small simulated warehouse per session (built in about 3 s)."""
+"""Fixtures of the trajmodel tests: one small simulated warehouse per session (built in about 3 s), and one
+warehouse built by the real simulator and the real ETL (about 10 s), whose manifest is the real publisher's."""
 
 from __future__ import annotations
 
@@ -8,6 +9,9 @@ from pathlib import Path
 
 import pytest
 import torch
+
+from pipelines.etl import run_etl
+from pipelines.synth import write_dataset
 
 sys.path.insert(0, str(Path(__file__).parent))
 
@@ -21,6 +25,24 @@ torch.set_num_threads(1)
 def sim_warehouse_master(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("wh") / "warehouse"
     build_warehouse(root)
+    return root
+
+
+@pytest.fixture(scope="session")
+def etl_warehouse_master(tmp_path_factory) -> Path:
+    """`ngsim synth` (seed 1, 0.25 simulated minutes per file) then the plain ETL runner: the published splits
+    and manifest (with its provenance) exactly as the pipeline writes them. Never modified by a test."""
+    base = tmp_path_factory.mktemp("etl")
+    write_dataset(base / "raw", seed=1, minutes=0.25)
+    run_etl(base / "raw", base / "warehouse")
+    return base / "warehouse"
+
+
+@pytest.fixture
+def etl_warehouse(etl_warehouse_master, tmp_path) -> Path:
+    """A private copy of :func:`etl_warehouse_master`."""
+    root = tmp_path / "etl-warehouse"
+    shutil.copytree(etl_warehouse_master, root, symlinks=True)
     return root
 
 

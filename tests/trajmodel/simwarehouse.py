@@ -3,7 +3,8 @@
 Vehicles drive along 5 lanes at constant speed with a little acceleration; some change lanes. The sample table
 follows the reference preprocessing (spec section 2: maneuver labels, 3x13 grid with floor(x + 0.5), id-threshold
 split, edge filter) closely enough for the loader and models; it is written with the layout of schemas/splits.py
-and published with Warehouse.publish_splits. One vehicle misses a frame (non-contiguous track).
+and published with Warehouse.publish_splits. One vehicle misses a frame (non-contiguous track). Its manifest has
+no provenance record (see build_warehouse).
 """
 
 from __future__ import annotations
@@ -98,7 +99,9 @@ def build_warehouse(root: Path, n_vehicles: int = 45, seed: int = 0, version: st
     traj = reference_rows(raw)
     wh = Warehouse(root)
     staged = wh.build_dir / f"splits-{version}"
-    manifest = {"data_version": version, "created_utc": "2026-01-01T00:00:00Z", "protocol": "cs-lstm", "source": "simulator", "splits": {}}
+    # the keys the publisher (pipelines/publish.py) writes, without its provenance record: like a warehouse published
+    # before provenance existed (tests of provenance use the real ETL's warehouse, conftest.etl_warehouse)
+    manifest = {"data_version": version, "created_utc": "2026-01-01T00:00:00Z", "protocol": "reference", "splits": {}}
     max_id = traj.group_by("dataset_id").agg(pl.col("vehicle_id").max().alias("m"))
     traj = traj.join(max_id, on="dataset_id").with_columns(
         ul1=(pl.col("m") * 0.7 + 0.5).floor(), ul2=(pl.col("m") * 0.8 + 0.5).floor()

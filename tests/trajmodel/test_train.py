@@ -37,7 +37,7 @@ def test_resume_gives_the_same_weights_and_seed_is_deterministic(sim_warehouse):
     assert rows[0] == "step,samples,epoch,phase,loss,lr,wall_s"
     assert [r.split(",")[3] for r in rows[1:]].count("val") == 2  # one validation per epoch, none repeated by resume
     run = get_run(sim_warehouse, part)
-    assert run["status"] == "finished" and run["epochs_done"] == 2 and run["data_source"] == "simulator"
+    assert run["status"] == "finished" and run["epochs_done"] == 2 and run["data_source"] == "unknown (no provenance in manifest)"
 
 
 def test_checkpoint_of_another_model_is_refused(sim_warehouse):
@@ -118,4 +118,4 @@ def test_cli_end_to_end_compare_and_attention(sim_warehouse):
     res = runner.invoke(app, ["attention", "--warehouse", str(sim_warehouse), "--run", cv])
     assert res.exit_code == 1 and "has no attention weights" in res.output
     md = (sim_warehouse / "reports" / "compare-sta.md").read_text()
-    assert "physics-notebook" in md and "| ft |" in md and "simulator, data_version test-v1" in md
+    assert "physics-notebook" in md and "| ft |" in md and "unknown (no provenance in manifest), data_version test-v1" in md

@@ -19,6 +19,8 @@ Where the paper is silent, the choices (each an option; the alternatives were tr
   social pooling (80 features; soc_enc is CS-LSTM's name for that tensor); ``"attn"`` (default) STA-LSTM's
   spatial attention over the 39 cells plus the target, with empty cells masked (the paper's M marks "vehicle
   presence"), concatenated with Z (128 inputs), which also yields the spatial weights for the figures.
+- ``pos_enc`` False: no positional encoding before the Transformer (the paper names none; the LSTM states it
+  attends over already carry their order); True adds the sinusoidal encoding of the 16 steps.
 - ``dropout`` 0.0 in the Transformer layer (short training runs; torch's default 0.1 is the alternative),
   ``layers`` 1 Transformer layer (MIAT, the authors' follow-up, used 1; spec 4.7), post-norm as torch's default.
 Attention returned: ``temporal`` (B, 16) the target's step-t query over its 16 steps (mean over heads) or the
@@ -35,6 +37,15 @@ from trajmodel.data import Batch
 from trajmodel.models.common import (
     ENC, ConvSocialPooling, Decoder, Encoder, Output, TrajectoryModel, attention_pool, cell_occupied, grid_slots, scatter_grid,
 )
+
+
+def sinusoid(length: int, d: int) -> torch.Tensor:
+    """(length, d) the Transformer's sinusoidal positional encoding (Vaswani et al. 2017, section 3.5)."""
+    pos = torch.arange(length, dtype=torch.float32)[:, None]
+    freq = torch.exp(torch.arange(0, d, 2, dtype=torch.float32) * (-torch.log(torch.tensor(10000.0)) / d))
+    pe = torch.zeros(length, d)
+    pe[:, 0::2], pe[:, 1::2] = torch.sin(pos * freq), torch.cos(pos * freq)
+    return pe
 
 
 class TransformerLayer(nn.Module):
@@ -74,13 +85,16 @@ class HybridSTALSTM(TrajectoryModel):
     default_epochs = 50  # the paper: 50 epochs (section 4)
 
     def __init__(self, out_length: int = 5, pool: str = "last", grid: str = "attn", layers: int = 1,
-                 dropout: float = 0.0, share_transformer: bool = True) -> None:
+                 dropout: float = 0.0, share_transformer: bool = True, pos_enc: bool = False) -> None:
         super().__init__(out_length)
         if pool not in ("last", "mean", "attn"):
             raise ValueError(f"hybrid: pool must be last, mean or attn, not {pool!r}")
         if grid not in ("flatten", "conv", "attn"):
             raise ValueError(f"hybrid: grid must be flatten, conv or attn, not {grid!r}")
         self.pool, self.grid = pool, grid
+        # sinusoidal positional encoding of the 16 history steps, added before the Transformer (not a parameter,
+        # not in the state dict); off: the LSTM states already carry the order
+        self.register_buffer("pos", sinusoid(16, ENC) if pos_enc else None, persistent=False)
         self.encoder = Encoder()  # LSTMEnc, shared by target and neighbours
         self.trans = TransformerEncoder(layers, dropout)  # TransEnc over the 16 time steps
         self.trans_nbr = self.trans if share_transformer else TransformerEncoder(layers, dropout)
@@ -107,9 +121,13 @@ class HybridSTALSTM(TrajectoryModel):
     def forward(self, batch: Batch) -> Output:
         # temporal representation: LSTMEnc then TransEnc, for the target and for every neighbour
         h, _ = self.encoder(batch.hist)
+        if self.pos is not None:
+            h = h + self.pos[:, None]
         z, w = self.trans(h.transpose(0, 1))  # (B, 16, 64)
         z_t, alpha_t = self._summarise(z, w)
         s, _ = self.encoder(batch.nbrs)
+        if self.pos is not None:
+            s = s + self.pos[:, None]
         zn, wn = self.trans_nbr(s.transpose(0, 1))  # (Nn, 16, 64)
         z_n, alpha_n = self._summarise(zn, wn)
 
