@@ -282,17 +282,24 @@ def _curves(wh: Path, runs: list[dict]) -> str:
 
 
 def pick_scenes(data: SplitData, n_steps: int = 5) -> dict[str, int]:
-    """One test sample per scene kind (keep/left/right/braking) with a full history and future: of the candidates,
-    the one with the most neighbours on the grid (ties: the first). Kinds without a candidate are left out."""
+    """One test sample per scene kind with a full 3 s history and 1 s future, a clear but typical one of its label
+    (the 90th percentile of a score): keep lane (normal speed) by neighbours on the grid; left / right change by the
+    lateral move to that side over the next second; braking by the drop of the distance covered in the next second
+    against the last one. Kinds without a candidate are left out."""
     full = data.hist_ok & (data.fut_avail >= n_steps)
-    nbrs = (data.nbr_rows >= 0).sum(1)
-    lat, lon = data.lat, data.lon
-    want = {"keep lane": (lat == 0) & (lon == 0), "left change": lat == 1, "right change": lat == 2, "braking": lon == 1}
+    row = data.target_row
+    ahead = data.xy[(row + 2 * n_steps).clamp(max=data.xy.shape[0] - 1)] - data.xy[row]  # (N, 2) ft, over 1 s
+    behind = data.xy[row] - data.xy[(row - 2 * n_steps).clamp(min=0)]
+    score = {"keep lane": (data.nbr_rows >= 0).sum(1).to(torch.float32), "left change": -ahead[:, 0],
+             "right change": ahead[:, 0], "braking": behind[:, 1] - ahead[:, 1]}
+    want = {"keep lane": (data.lat == 0) & (data.lon == 0), "left change": data.lat == 1,
+            "right change": data.lat == 2, "braking": data.lon == 1}
     out = {}
     for name, sel in want.items():
         idx = torch.nonzero(sel & full).flatten()
-        if idx.numel():
-            out[name] = int(idx[torch.argmax(nbrs[idx])])
+        if idx.numel():  # the 90th percentile, not the maximum: the extremes of noisy tracks are often glitches
+            order = idx[torch.argsort(score[name][idx], stable=True)]
+            out[name] = int(order[int(0.9 * (order.numel() - 1))])
     return out
 
 
