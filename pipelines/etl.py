@@ -207,6 +207,24 @@ def input_digests(raw_dir: Path) -> list[list[str]]:
     return [[f.name, file_sha256(f)] for f in list_raw_files(raw_dir)]
 
 
+def unchanged_run(wh: Warehouse, keys: dict[str, str]) -> EtlResult | None:
+    """The run, when every step is recorded in the published file with its current key and the splits are
+    there: reported from that record, without copying or publishing the DuckDB file again. None otherwise."""
+    if not wh.db_path.exists():
+        return None
+    try:
+        wh.current_splits()
+        steps = []
+        for name, key in keys.items():
+            reports = cached_reports(wh.db_path, name, key)
+            if reports is None:
+                return None
+            steps.append(StepResult(name, reports, key, skipped=True))
+    except (WarehouseError, duckdb.Error):
+        return None  # a missing split folder or an unreadable file: rebuild
+    return EtlResult(steps)
+
+
 def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: Runner | None = None,
                  code_root: Path = REPO_ROOT) -> EtlResult:
     """Builds a private copy of ngsim.duckdb, runs every step in it and publishes it atomically. The step keys
@@ -221,6 +239,10 @@ def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: 
     result = EtlResult()
     entered = False
     try:
+        with wh.lock("ngsim.duckdb", wait=False):
+            unchanged = unchanged_run(wh, keys)
+        if unchanged is not None:
+            return unchanged
         with wh.building() as db:
             entered = True
             result.steps.append(runner.ingest(raw_dir, db, config, keys[INGEST]))

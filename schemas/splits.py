@@ -29,6 +29,7 @@ import polars as pl
 
 from schemas.features import GRID_COLUMNS, grid_ids_non_negative  # GRID_COLUMNS: part of the published layout
 from schemas.staging import RowKeyed
+from schemas.warehouse import SPLITS
 
 SAMPLE_COLUMNS: dict[str, str] = {
     "dataset_id": "Int8",
@@ -61,7 +62,6 @@ VEHICLE_COLUMNS: dict[str, str] = {
 
 # -- Pandera models ------------------------------------------------------------------------------------------
 
-SPLIT_NAMES = ["train", "val", "test"]
 
 
 def _one_split_per_vehicle(lf: pl.LazyFrame) -> pl.LazyFrame:
@@ -82,7 +82,7 @@ class VehicleSplit(pa.DataFrameModel):
 
     dataset_id: pl.Int8 = pa.Field(isin=[1, 2, 3, 4, 5, 6])
     vehicle_id: pl.Int32 = pa.Field(ge=1)
-    split: pl.String = pa.Field(isin=SPLIT_NAMES)
+    split: pl.String = pa.Field(isin=list(SPLITS))
     track_rows: pl.Int32 = pa.Field(ge=1)
     first_frame: pl.Int32 = pa.Field(ge=0)
     frame_31: pl.Int32 = pa.Field(nullable=True)
@@ -155,7 +155,7 @@ class SplitSamples(SplitSample, SplitRows):
     """splits.samples (a DuckDB view over splits.sample_rows and the features): :class:`SplitSample` plus
     ``split`` and the row's first raw ``line_number``; a vehicle belongs to exactly one split."""
 
-    split: pl.String = pa.Field(isin=SPLIT_NAMES)
+    split: pl.String = pa.Field(isin=list(SPLITS))
     line_number: pl.Int32 = pa.Field(ge=1)
 
     class Config:
@@ -173,7 +173,7 @@ class SampleRows(SplitRows):
     first six reference columns and the row's first raw ``line_number``; a vehicle belongs to exactly one
     split. The view splits.samples adds the labels and the grid (:class:`SplitSamples`)."""
 
-    split: pl.String = pa.Field(isin=SPLIT_NAMES)
+    split: pl.String = pa.Field(isin=list(SPLITS))
     dataset_id: pl.Int8 = pa.Field(isin=[1, 2, 3, 4, 5, 6])
     vehicle_id: pl.Int32 = pa.Field(ge=1)
     frame_id: pl.Int32 = pa.Field(ge=0)

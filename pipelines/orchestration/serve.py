@@ -22,7 +22,6 @@ from prefect import serve
 from prefect.client.schemas.objects import ConcurrencyLimitConfig, ConcurrencyLimitStrategy
 from prefect.deployments.runner import EntrypointType
 from prefect.schedules import Cron
-from prefect.settings import PREFECT_API_URL, temporary_settings
 from rich.console import Console
 
 from pipelines.orchestration.etl_flow import ngsim_etl
@@ -34,6 +33,7 @@ from pipelines.orchestration.server import (
     require_api,
     start_server,
     stop_process,
+    use_api,
 )
 from schemas.warehouse import WarehouseError
 
@@ -88,13 +88,12 @@ def serve_command(warehouse: Path, raw: Path, eval_cron: str = "0 3 * * *") -> N
             require_api(url, say)
         else:
             server, url = start_server(home, say)
-            os.environ["PREFECT_API_URL"] = url  # read by the flow-run subprocesses and by prefect.serve below
+            use_api(url)  # for prefect.serve below and the flow-run subprocesses
             marker.write_text(url + "\n")
         say(f"Prefect API: {url}\n  export PREFECT_API_URL={url}\n"
             f"  prefect deployment run {ETL_DEPLOYMENT} --watch\n"
             f"  prefect deployment run {EVAL_DEPLOYMENT} --watch")
-        with temporary_settings(updates={PREFECT_API_URL: url}):
-            serve(*deployments(warehouse, raw, eval_cron))
+        serve(*deployments(warehouse, raw, eval_cron))
     except WarehouseError as exc:
         err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)

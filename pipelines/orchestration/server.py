@@ -9,7 +9,8 @@ start one more temporary server.
 
 A server that is slow to start is waited for, not given up on: the health check is retried with a growing
 pause (0.25 s doubling to 5 s), a line says what is awaited every 15 s, and the limit is long and stated
-(``NGSIM_PREFECT_START_TIMEOUT_S``, default 600 s; a Prefect server takes 13-36 s on an idle 2-core machine and
+(``NGSIM_PREFECT_START_TIMEOUT_S``, default 600 s; a configured server that does not answer is retried
+for ``NGSIM_PREFECT_CONNECT_TIMEOUT_S``, default 60 s; a Prefect server takes 13-36 s on an idle 2-core machine and
 minutes under heavy load).
 """
 
@@ -29,7 +30,8 @@ from pathlib import Path
 
 from prefect.events.worker import EventsWorker
 from prefect.logging.handlers import APILogWorker
-from prefect.settings import PREFECT_API_URL, Settings, temporary_settings
+from prefect.context import refresh_global_settings_context
+from prefect.settings import Settings
 
 from schemas.warehouse import WarehouseError
 
@@ -38,8 +40,10 @@ SERVE_URL_FILE = "ngsim-serve.url"
 START_TIMEOUT_ENV = "NGSIM_PREFECT_START_TIMEOUT_S"
 START_TIMEOUT_S = 600.0
 """How long a starting local server is waited for (override: NGSIM_PREFECT_START_TIMEOUT_S)."""
-CONFIGURED_TIMEOUT_S = 60.0
-"""How long a configured server that does not answer is retried before the command gives up."""
+CONNECT_TIMEOUT_ENV = "NGSIM_PREFECT_CONNECT_TIMEOUT_S"
+CONNECT_TIMEOUT_S = 60.0
+"""How long a configured server that does not answer is retried before the command gives up (override:
+NGSIM_PREFECT_CONNECT_TIMEOUT_S)."""
 PROGRESS_EVERY_S = 15.0
 
 
@@ -81,16 +85,16 @@ def wait_healthy(url: str, limit_s: float, what: str, say: Callable[[str], None]
         pause = min(5.0, pause * 2)
 
 
-def start_timeout_s() -> float:
-    raw = os.environ.get(START_TIMEOUT_ENV)
+def _seconds(env: str, default: float) -> float:
+    raw = os.environ.get(env)
     if raw is None:
-        return START_TIMEOUT_S
+        return default
     try:
         value = float(raw)
     except ValueError:
         value = -1.0
-    if value <= 0:
-        raise WarehouseError(f"{START_TIMEOUT_ENV}={raw!r}: expected a positive number of seconds")
+    if not value > 0:
+        raise WarehouseError(f"{env}={raw!r}: expected a positive number of seconds")
     return value
 
 
@@ -120,7 +124,7 @@ def start_server(home: Path, say: Callable[[str], None], port: int | None = None
     prefect_bin = Path(sys.executable).with_name("prefect")
     cmd = [str(prefect_bin) if prefect_bin.exists() else "prefect", "server", "start",
            "--host", "127.0.0.1", "--port", str(port)]
-    limit = start_timeout_s()
+    limit = _seconds(START_TIMEOUT_ENV, START_TIMEOUT_S)
     say(f"starting a local Prefect server on {url} (SQLite in {home}, log {log_path}); "
         f"waiting up to {limit:.0f} s for it to answer ...")
     with open(log_path, "ab") as log:
@@ -166,20 +170,20 @@ def stop_process(proc: subprocess.Popen, grace_s: float = 20.0) -> None:
 
 
 def require_api(url: str, say: Callable[[str], None]) -> None:
-    """Fails with a clear message when the configured server at ``url`` does not answer within
-    CONFIGURED_TIMEOUT_S (retried with backoff meanwhile)."""
+    """Fails with a clear message when the configured server at ``url`` does not answer within the connect
+    limit (retried with backoff meanwhile)."""
     if api_healthy(url):
         return
-    say(f"the Prefect server at PREFECT_API_URL={url} does not answer yet; retrying for up to "
-        f"{CONFIGURED_TIMEOUT_S:.0f} s ...")
+    limit = _seconds(CONNECT_TIMEOUT_ENV, CONNECT_TIMEOUT_S)
+    say(f"the Prefect server at PREFECT_API_URL={url} does not answer yet; retrying for up to {limit:.0f} s ...")
     try:
-        wait_healthy(url, CONFIGURED_TIMEOUT_S, "the configured Prefect server", say)
+        wait_healthy(url, limit, "the configured Prefect server", say)
     except WarehouseError:
         raise WarehouseError(
-            f"the Prefect server at PREFECT_API_URL={url} (from the environment or the active Prefect profile) "
-            f"did not answer within {CONFIGURED_TIMEOUT_S:.0f} s; start it (`prefect server start` or "
-            "`ngsim serve`), or unset PREFECT_API_URL (`prefect config unset PREFECT_API_URL`) to let ngsim "
-            "start a local one"
+            f"the Prefect server at PREFECT_API_URL={url} is not reachable: no answer within {limit:.0f} s "
+            f"({CONNECT_TIMEOUT_ENV}); PREFECT_API_URL comes from the environment or the active Prefect profile; "
+            "start that server (`prefect server start` or `ngsim serve`), or unset PREFECT_API_URL "
+            "(`prefect config unset PREFECT_API_URL`) to let ngsim start a local one"
         ) from None
 
 
@@ -215,13 +219,18 @@ def prefect_api(warehouse_dir: Path, say: Callable[[str], None]) -> Iterator[str
     proc = None
     if url is None:
         proc, url = start_server(local_home(warehouse_dir), say)
-    os.environ["PREFECT_API_URL"] = url  # for subprocesses (the task runner's workers)
+    use_api(url)
     try:
-        with temporary_settings(updates={PREFECT_API_URL: url}):
-            yield url
-            if proc is not None:
-                _drain_prefect_workers()
+        yield url
+        if proc is not None:
+            _drain_prefect_workers()
     finally:
-        del os.environ["PREFECT_API_URL"]
+        del os.environ["PREFECT_API_URL"]  # the process's settings keep the URL: nothing starts an ephemeral server
         if proc is not None:
             stop_process(proc)
+
+
+def use_api(url: str) -> None:
+    """Points this process (its settings, also those read at exit) and its subprocesses at ``url``."""
+    os.environ["PREFECT_API_URL"] = url
+    refresh_global_settings_context()

@@ -8,6 +8,7 @@ from pipelines.config import EtlConfig
 from pipelines.report import StageReport
 from pipelines.stages.common import Timer, build_validated_table, connect, count, require_table, sql_text
 from pipelines.stages.protocols import protocol_of
+from schemas.warehouse import SPLITS
 from schemas.splits import VehicleSplit
 
 TABLE = "splits.vehicles"
@@ -24,5 +25,5 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
                                       {"history_rows": protocol.history_rows})
         rows_in = count(con, "staging.trajectories")
         by_split = dict(con.execute(f"select split, count(*) from {TABLE} group by split").fetchall())
-    notes = {f"{s} vehicles": int(by_split.get(s, 0)) for s in ("train", "val", "test")}
+    notes = {f"{s} vehicles": int(by_split.get(s, 0)) for s in SPLITS}
     return StageReport("split", TABLE, rows_in, frame.height, {}, notes, timer.seconds)

@@ -11,6 +11,7 @@ from pipelines.stages.common import (
     Timer, build_validated_table, connect, count, replace_view, require_table, sql_text,
 )
 from pipelines.stages.protocols import protocol_of
+from schemas.warehouse import SPLITS
 from schemas.splits import SampleRows
 
 TABLE = "splits.sample_rows"
@@ -32,7 +33,7 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
         per = con.execute(
             f"select split, dataset_id, count(*) from {TABLE} group by all order by all"
         ).fetchall()
-    notes = {f"{s} samples": sum(n for s2, _, n in per if s2 == s) for s in ("train", "val", "test")}
+    notes = {f"{s} samples": sum(n for s2, _, n in per if s2 == s) for s in SPLITS}
     notes.update({f"{s} samples, dataset {d}": int(n) for s, d, n in per})
     return StageReport(
         "samples",

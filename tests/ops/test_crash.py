@@ -8,6 +8,7 @@ import subprocess
 import time
 
 import psutil
+import pytest
 
 from pipelines.etl import run_etl
 from pipelines.stages import STAGES
@@ -15,6 +16,7 @@ from schemas.warehouse import Warehouse
 from tests.ops.helpers import alive, ngsim, ops_env, split_contents, stop, table_contents, wait_for
 
 
+@pytest.mark.slow
 def test_kill_9_mid_stage_then_rerun_equals_a_clean_run(clean_warehouse, raw_dir, prefect_server, tmp_path):
     wh = tmp_path / "wh"
     log = tmp_path / "etl.log"

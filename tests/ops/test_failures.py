@@ -5,6 +5,8 @@ from __future__ import annotations
 import shutil
 import subprocess
 
+import pytest
+
 from schemas.warehouse import Warehouse
 from tests.ops.helpers import free_port, ngsim, ops_env
 
@@ -15,13 +17,14 @@ def _run(args, env, timeout=120):
 
 def test_an_unreachable_prefect_server_is_named(tmp_path):
     dead = f"http://127.0.0.1:{free_port()}/api"
-    env = ops_env(dead, tmp_path / "home")
+    env = dict(ops_env(dead, tmp_path / "home"), NGSIM_PREFECT_CONNECT_TIMEOUT_S="3")
     (tmp_path / "raw").mkdir()
     for args in (["etl", "--raw", str(tmp_path / "raw"), "--warehouse", str(tmp_path / "wh")],
                  ["serve", "--raw", str(tmp_path / "raw"), "--warehouse", str(tmp_path / "wh")]):
         res = _run(args, env)
         assert res.returncode == 1, (args, res.stdout, res.stderr)
         assert f"Prefect server at PREFECT_API_URL={dead} is not reachable" in res.stderr.replace("\n", " ")
+        assert "retrying for up to 3 s" in res.stderr
         assert "Traceback" not in res.stderr
 
 
@@ -33,6 +36,7 @@ def test_a_missing_raw_folder_is_named(tmp_path):
     assert "Traceback" not in res.stderr
 
 
+@pytest.mark.slow
 def test_a_second_concurrent_etl_run_is_refused(clean_warehouse, raw_dir, prefect_server, tmp_path):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
     before = (wh / "ngsim.duckdb").stat().st_mtime_ns

@@ -9,6 +9,7 @@ import threading
 import time
 
 import duckdb
+import pytest
 
 from pipelines.sqlshell import Inspector
 from schemas.warehouse import Warehouse
@@ -51,6 +52,7 @@ def test_one_session_shows_the_warehouse_and_the_eval_tables(clean_warehouse, tm
         assert len(res.rows) == 3 and res.truncated
 
 
+@pytest.mark.slow
 def test_sql_cli_and_a_running_flow_do_not_block_each_other(clean_warehouse, raw_dir, prefect_server, tmp_path):
     """A flow rebuilds the warehouse (one raw file changed) while a session queries it in a loop: every
     statement succeeds and sees either the old or the new complete table, and the flow completes."""

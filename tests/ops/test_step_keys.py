@@ -19,8 +19,12 @@ ALL_STEPS = [INGEST, *(s.name for s in STAGES), PUBLISH]
 
 def test_rerun_of_an_unchanged_warehouse_skips_every_step_and_changes_nothing(clean_warehouse, raw_dir, tmp_path, code_root):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
+    published = (wh / "ngsim.duckdb").stat()
     result = run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)
     assert result.skipped == ALL_STEPS
+    # nothing was copied and published again: the same file (inode) with the same modification time
+    now = (wh / "ngsim.duckdb").stat()
+    assert (now.st_ino, now.st_mtime_ns) == (published.st_ino, published.st_mtime_ns)
     assert table_contents(wh / "ngsim.duckdb", True) == table_contents(clean_warehouse / "ngsim.duckdb", True)
     assert Warehouse(wh).splits_manifest()["data_version"] == Warehouse(clean_warehouse).splits_manifest()["data_version"]
 

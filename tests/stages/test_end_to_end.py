@@ -8,6 +8,9 @@ import polars as pl
 import pytest
 import scipy.io
 
+from pipelines.etl import run_etl
+from pipelines.export_mat import export_mat_command
+from pipelines.synth import write_dataset
 from schemas.splits import GRID_COLUMNS
 from schemas.warehouse import Warehouse
 from tests.stages import oracle
@@ -15,11 +18,7 @@ from tests.stages import oracle
 
 @pytest.mark.slow
 def test_simulated_files_end_to_end(tmp_path):
-    synth = pytest.importorskip("pipelines.synth")
-    from pipelines.etl import run_etl
-    from pipelines.export_mat import export_mat_command
-
-    synth.write_dataset(tmp_path / "raw", seed=3, minutes=0.2)
+    write_dataset(tmp_path / "raw", seed=3, minutes=0.2)
     run_etl(tmp_path / "raw", tmp_path / "wh")
     wh = Warehouse(tmp_path / "wh")
     con = duckdb.connect(str(wh.db_path), read_only=True)

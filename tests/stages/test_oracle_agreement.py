@@ -6,6 +6,7 @@ from __future__ import annotations
 import polars as pl
 import pytest
 
+from pipelines.synth import simulate_period
 from tests.stages.helpers import mismatches, run_stages
 from tests.stages.scenarios import random_traffic
 
@@ -21,10 +22,9 @@ def test_random_lattice_traffic_matches_oracle(tmp_path, seed):
 
 
 def test_simulator_output_matches_oracle(tmp_path):
-    synth = pytest.importorskip("pipelines.synth")
     parts = []
     for site, ds in (("us-101", 1), ("i-80", 4)):
-        parts.append(synth.simulate_period(site, 0, 0.5, 7).with_columns(dataset_id=pl.lit(ds, pl.Int8)))
+        parts.append(simulate_period(site, 0, 0.5, 7).with_columns(dataset_id=pl.lit(ds, pl.Int8)))
     rows = pl.concat(parts).with_columns(
         line_number=(pl.int_range(pl.len()).over("dataset_id") + 1).cast(pl.Int32)
     )

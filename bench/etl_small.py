@@ -1,0 +1,73 @@
+"""`ngsim etl` on six small files (about 64,000 rows in all), wall clock from the command line, the start of
+its own local Prefect server included: the bound is 30 s on a quiet 2-core machine.
+
+    .venv/bin/python bench/etl_small.py [--rows 64000] [--minutes 0.25] [--seed 3] [--runs 1]
+
+The six simulator files (``--minutes`` each, every n-th vehicle kept, n chosen for about ``--rows`` data lines
+in all, as the ops tests' fixture) are written once (not timed). Each run is ``ngsim etl`` into a fresh warehouse, in a fresh PREFECT_HOME with no
+PREFECT_API_URL, so it starts (and stops) its own server. Printed: rows, wall seconds per run, the server's own
+start time as ngsim reports it, and the 1-minute load average before and after (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+from pipelines.synth import write_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+NGSIM = REPO / ".venv" / "bin" / "ngsim"
+
+
+def small_raw(out: Path, minutes: float, rows: int, seed: int) -> tuple[int, int]:
+    """The six files with every n-th vehicle, n chosen for about ``rows`` lines; returns (lines, n)."""
+    full = out.with_name(out.name + "-full")
+    write_dataset(full, seed=seed, minutes=minutes)
+    files = {src.name: src.read_text().splitlines(keepends=True) for src in sorted(full.glob("*.txt"))}
+    stride = max(1, round(sum(len(lines) for lines in files.values()) / rows))
+    out.mkdir(parents=True)
+    written = 0
+    for name, lines in files.items():
+        kept = [line for line in lines if int(line.split(None, 1)[0]) % stride == 0]
+        (out / name).write_text("".join(kept))
+        written += len(kept)
+    shutil.rmtree(full)
+    return written, stride
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=0.25)
+    ap.add_argument("--rows", type=int, default=64_000)
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--runs", type=int, default=1)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="etl-small-") as tmp:
+        raw = Path(tmp) / "raw"
+        rows, stride = small_raw(raw, args.minutes, args.rows, args.seed)
+        print(f"raw: 6 files, {rows:,} data lines ({args.minutes} min each, every {stride}th vehicle)")
+        for run in range(1, args.runs + 1):
+            wh, home = Path(tmp) / f"wh{run}", Path(tmp) / f"prefect-home{run}"
+            env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_PROFILE")}
+            env["PREFECT_HOME"] = str(home)
+            load_before = os.getloadavg()[0]
+            t0 = time.perf_counter()
+            res = subprocess.run([str(NGSIM), "etl", "--raw", str(raw), "--warehouse", str(wh)], env=env,
+                                 capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            if res.returncode != 0:
+                raise SystemExit(f"ngsim etl failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}")
+            ready = re.search(r"local Prefect server ready after (\d+) s", res.stderr)
+            print(f"run {run}: ngsim etl {wall:.1f} s wall (server start {ready.group(1) if ready else '?'} s), "
+                  f"load average {load_before:.2f} before, {os.getloadavg()[0]:.2f} after, {os.cpu_count()} cores")
+
+
+if __name__ == "__main__":
+    main()

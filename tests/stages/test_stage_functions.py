@@ -1,0 +1,50 @@
+"""The stages' own functions on frames of a few rows: the neighbour-grid cell a vehicle falls into and which of
+two vehicles in one cell wins, and the lane-change and braking labels."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipelines.stages.s2_features_maneuvers import label
+from pipelines.stages.s3_features_neighbour_grid import fill_grid
+
+
+def _grid(lane, y, vehicle, order_key):
+    n = len(lane)
+    grid = np.zeros((n, 39), dtype=np.int32)
+    fill_grid(grid, np.zeros(n, np.int32), np.array(lane, np.int8), np.array(y, np.float32),
+              np.array(vehicle, np.int32), np.array(order_key, np.int64))
+    return grid
+
+
+def test_grid_cells_and_the_last_visited_of_two_vehicles_in_one_cell():
+    # ego 1 in lane 2 at y = 100 ft; 2 and 3 ahead in its lane at +30 and +31 ft (both cell 8: round(120/15),
+    # round(121/15)); 4 alongside in lane 1 (left: grid lane 0, cell 6)
+    lane, y, vehicle = [2, 2, 2, 1], [100.0, 130.0, 131.0, 100.0], [1, 2, 3, 4]
+    grid = _grid(lane, y, vehicle, order_key=[1, 2, 3, 4])
+    assert grid[0, 13 + 8] == 3  # the later visit wins the shared cell
+    assert grid[0, 6] == 4
+    assert grid[3, 2 * 13 + 6] == 1  # seen from 4, ego 1 is alongside on its right
+    assert np.count_nonzero(grid[0]) == 2
+    swapped = _grid(lane, y, vehicle, order_key=[1, 3, 2, 4])
+    assert swapped[0, 13 + 8] == 2
+    # 90 ft and more away is outside the grid; the ego itself (dy = 0 in its own lane) never appears
+    far = _grid([2, 2], [100.0, 190.0], [1, 2], [1, 2])
+    assert not far.any()
+
+
+def test_lane_change_and_braking_labels():
+    n = 120
+    row_pos = np.arange(n, dtype=np.int32)
+    rows = np.full(n, n, dtype=np.int32)
+    frame = np.arange(n, dtype=np.int32)
+    lane = np.where(row_pos < 60, 2, 3).astype(np.int8)  # one change to the right at row 60
+    y = np.arange(n, dtype=np.float32) * 5.0  # constant speed: never braking
+    lateral, longitudinal = label(row_pos, rows, frame, lane, y)
+    assert lateral[0] == 1 and lateral[n - 1] == 1  # lane 40 rows before and after unchanged
+    assert lateral[30] == 3 and lateral[90] == 3  # lane 40 rows later / earlier differs: a right change
+    assert (longitudinal == 1).all()
+    slowing = np.concatenate([np.arange(60) * 5.0, 300 + np.arange(60) * 1.0]).astype(np.float32)
+    _, longitudinal = label(row_pos, rows, frame, np.full(n, 2, np.int8), slowing)
+    assert longitudinal[59] == 2  # next 5 s at 1/5 the speed of the last 3 s: braking (< 0.8)
+    assert longitudinal[0] == 1 and longitudinal[n - 1] == 1
