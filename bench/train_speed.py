@@ -1,61 +1,147 @@
-"""Training throughput (samples/s: loader + forward + backward + Adam step, batch 128) of sta-lstm and hybrid
-on CPU, and on CUDA when available (the same code).
+"""Training throughput (samples/s: batch + forward + backward + Adam step) of every trainable model, each beside
+the reference path in the same run, on the same batches.
 
-    .venv/bin/python bench/train_speed.py --warehouse warehouse [--steps 30] [--threads 1]
+    .venv/bin/python bench/train_speed.py --warehouse warehouse [--models sta-lstm,cs-lstm] [--steps 20]
+
+The reference path is what the reference code does per batch: the per-sample loader port
+(tests/trajmodel/reference_loader.py, ``__getitem__`` per sample + ``collate_fn``) feeding the same model class,
+batch 128, with torch's default float handling (denormals computed, not flushed). Our path: the vectorised
+gather of trajmodel.data and ``torch.set_flush_denormal(True)``. Both use the same CPU threads.
+
+Method: both paths start from the same weights, warmed up by ``--warmup`` steps at ``--lr`` (1e-2, the quick
+recipe: it saturates LSTM gates, where denormals appear), then take the same ``--steps`` batches with the steps of
+the two paths interleaved (ref, ours, ref, ours, ...) so that the load of a shared machine falls on both alike.
+Printed per model: samples/s of each path, the ratio, and the mean training loss of each path over the timed
+steps (ft^2; the two follow the same batches from the same weights, so they agree unless flushing changed
+something), with the load average before and after. On CUDA (when available) our path is also timed on the
+device: the split's tensors on the GPU, bf16 autocast, at the batch sizes of ``--cuda-batches``.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
+import os
+import sys
 import time
+from pathlib import Path
 
 import torch
 
-from trajmodel.data import open_split
-from trajmodel.models import build_model, count_parameters
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "trajmodel"))
+
+from reference_loader import ReferenceDataset  # noqa: E402
+from schemas.warehouse import Warehouse  # noqa: E402
+from trajmodel.data import Batch, open_split  # noqa: E402
+from trajmodel.models import MODELS, build_model, count_parameters  # noqa: E402
+from trajmodel.train import cpu_threads  # noqa: E402
+
+NEIGHBOUR_MODELS = {"sta-lstm", "cs-lstm", "cs-lstm-m", "sa-lstm", "hybrid"}
 
 
-def rate(model_name: str, data, device: str, steps: int, batch_size: int) -> float:
+def reference_batch(ref: ReferenceDataset, index: torch.Tensor) -> Batch:
+    hist, nbrs, mask, lat, lon, fut, op_mask = ref.collate_fn([ref[int(i)] for i in index])
+    return Batch(hist=hist, nbrs=nbrs, mask=mask.bool(), lat=lat, lon=lon, fut=fut, op_mask=op_mask, index=index)
+
+
+def step(model, opt, batch: Batch) -> float:
+    loss = model.loss(batch, 0, 1)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 10)
+    opt.step()
+    return float(loss.detach())
+
+
+def compare(name: str, data, ref: ReferenceDataset, batches: list[torch.Tensor], warmup: list[torch.Tensor], lr: float) -> dict:
     torch.manual_seed(0)
-    model = build_model(model_name).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    g = torch.Generator().manual_seed(0)
-    total, t0 = 0, None
+    ours = build_model(name)
+    opt = torch.optim.Adam(ours.parameters(), lr=lr)
+    torch.set_flush_denormal(True)
+    for index in warmup:  # warm-up through the fast path; the reference path starts from the same state
+        step(ours, opt, data.batch(index))
+    theirs = copy.deepcopy(ours)
+    opt_ref = torch.optim.Adam(theirs.parameters(), lr=lr)
+    opt_ref.load_state_dict(copy.deepcopy(opt.state_dict()))
+    t_ours = t_ref = 0.0
+    loss_ours = loss_ref = 0.0
+    for index in batches:
+        torch.set_flush_denormal(False)
+        t = time.perf_counter()
+        loss_ref += step(theirs, opt_ref, reference_batch(ref, index))
+        t_ref += time.perf_counter() - t
+        torch.set_flush_denormal(True)
+        t = time.perf_counter()
+        loss_ours += step(ours, opt, data.batch(index))
+        t_ours += time.perf_counter() - t
+    n = sum(len(b) for b in batches)
+    return {"ours": n / t_ours, "ref": n / t_ref, "loss_ours": loss_ours / len(batches), "loss_ref": loss_ref / len(batches)}
+
+
+def cuda_rate(name: str, data, batch_size: int, steps: int, lr: float) -> float:
+    dev = torch.device("cuda")
+    gpu = data.to(dev)
+    torch.manual_seed(0)
+    model = build_model(name).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    g = torch.Generator(device=dev).manual_seed(0)
     for i in range(steps + 5):
-        if i == 5:  # warm-up steps excluded
-            if device == "cuda":
-                torch.cuda.synchronize()
-            t0, total = time.perf_counter(), 0
-        batch = data.batch(torch.randint(0, len(data), (batch_size,), generator=g)).to(device)
-        loss = model.loss(batch, 0, 1)
+        if i == 5:
+            torch.cuda.synchronize()
+            t0 = time.perf_counter()
+        batch = gpu.batch(torch.randint(0, len(data), (batch_size,), generator=g, device=dev))
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            loss = model.loss(batch, 0, 1)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10)
         opt.step()
-        total += batch_size
-    if device == "cuda":
-        torch.cuda.synchronize()
-    return total / (time.perf_counter() - t0)
+    torch.cuda.synchronize()
+    return steps * batch_size / (time.perf_counter() - t0)
 
 
 def main() -> None:
+    trainable = [m for m in MODELS if count_parameters(build_model(m)) > 0]
     ap = argparse.ArgumentParser()
     ap.add_argument("--warehouse", default="warehouse")
-    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--models", default=",".join(trainable))
+    ap.add_argument("--steps", type=int, default=20, help="timed batches per path and model")
+    ap.add_argument("--warmup", type=int, default=30, help="untimed batches before timing (fast path)")
     ap.add_argument("--batch-size", type=int, default=128)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--models", default="sta-lstm,hybrid")
+    ap.add_argument("--lr", type=float, default=1e-2)
+    ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: trajmodel.train.cpu_threads())")
+    ap.add_argument("--cuda-batches", default="128,4096,16384")
     a = ap.parse_args()
-    torch.set_num_threads(a.threads)
+    models = [m for m in a.models.split(",") if m]
+    unknown = [m for m in models if m not in trainable]
+    if unknown or a.steps < 1 or a.warmup < 0 or a.batch_size < 1:
+        sys.exit(f"--models must name trainable models ({', '.join(trainable)}); --steps, --batch-size >= 1, --warmup >= 0")
+    threads = cpu_threads(a.threads)
+    torch.set_num_threads(threads)
     data, manifest = open_split(a.warehouse, "train")
-    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-    print(f"train split of {manifest.get('data_version')}: {len(data)} samples; batch {a.batch_size}, {a.steps} timed steps, "
-          f"{a.threads} CPU thread(s)")
-    for dev in devices:
-        name = torch.cuda.get_device_name() if dev == "cuda" else "cpu"
-        for m in a.models.split(","):
-            n = count_parameters(build_model(m))
-            print(f"{m:10s} {n:>9,} params  {dev:4s} ({name}): {rate(m, data, dev, a.steps, a.batch_size):10,.0f} samples/s")
+    t = time.perf_counter()
+    ref = ReferenceDataset(Warehouse(a.warehouse).current_splits() / "train", t_f=10)
+    ref_load = time.perf_counter() - t
+    g = torch.Generator().manual_seed(0)
+    draw = lambda k: [torch.randint(0, len(data), (a.batch_size,), generator=g) for _ in range(k)]  # noqa: E731
+    warmup, batches = draw(a.warmup), draw(a.steps)
+    load0 = os.getloadavg()
+    print(f"train split of {manifest.get('data_version')}: {len(data):,} samples; batch {a.batch_size}, {a.warmup} warm-up + "
+          f"{a.steps} timed steps per path, lr {a.lr:g}, {threads} CPU thread(s) of {len(os.sched_getaffinity(0))}; "
+          f"reference tracks dict built in {ref_load:.1f} s; load average {load0[0]:.2f}")
+    print(f"{'model':11s} {'params':>9s} {'ours/s':>9s} {'ref/s':>9s} {'ratio':>6s}  {'loss ours':>10s} {'loss ref':>10s}")
+    for m in models:
+        r = compare(m, data, ref, batches, warmup, a.lr)
+        goal = "  (goal >= 3x)" if m in NEIGHBOUR_MODELS else ""
+        print(f"{m:11s} {count_parameters(build_model(m)):>9,} {r['ours']:>9,.0f} {r['ref']:>9,.0f} {r['ours'] / r['ref']:>5.1f}x"
+              f"  {r['loss_ours']:>10.3f} {r['loss_ref']:>10.3f}{goal}", flush=True)
+    load1 = os.getloadavg()
+    print(f"load average {load0[0]:.2f} -> {load1[0]:.2f} (1 min), {load1[1]:.2f} (5 min)")
+    if torch.cuda.is_available():
+        print(f"CUDA ({torch.cuda.get_device_name()}), our path, bf16 autocast, split tensors on the device:")
+        for m in models:
+            for bs in (int(x) for x in a.cuda_batches.split(",")):
+                print(f"{m:11s} batch {bs:>6,}: {cuda_rate(m, data, bs, a.steps, a.lr):12,.0f} samples/s", flush=True)
 
 
 if __name__ == "__main__":

@@ -46,7 +46,8 @@ Its row in ``eval.runs``: status 'running' while it trains, 'finished' when it s
 below, 'failed' when an error ended it (the error is re-raised as :class:`TrainingFailed` or
 :class:`TrainingDiverged`); ``stop_reason`` 'early_stop' | 'budget' | 'max_epochs' | 'failed'; ``best_val_loss``,
 ``best_step`` (optimiser steps); ``final_val_loss`` is the last validation. Untrained models (cv,
-physics-notebook) are 'finished' with stop_reason 'max_epochs' after 0 epochs.
+physics-notebook) are 'finished' with stop_reason 'max_epochs' after 0 epochs; cv gets one validation (a
+single 'val' row at step 0 in metrics.csv, lr 0), physics-notebook none (it is scored on raw tracks).
 
 Data-parallel: under ``torchrun`` (env WORLD_SIZE > 1) every rank takes every WORLD_SIZE-th sample of the same
 seeded permutation, gradients are averaged by DistributedDataParallel (gloo on CPU, nccl on CUDA), rank 0 writes;
@@ -462,6 +463,10 @@ def _fit(cfg, model, train_data, val_data, device, out, run_row, ckpt, data_vers
             state.best_val_loss, state.best_step = val, 0
             state.history.append({"step": 0, "samples": 0, "epoch": 0, "train_loss": None, "val_loss": val,
                                   "lr": None, "wall_s": 0.0})
+            if rank == 0:
+                metrics = _Metrics(out, None)
+                metrics.row(0, 0, 0, "val", val, 0.0, 0.0)
+                metrics.close()
         checkpoint("best")
         checkpoint("last")
         return state

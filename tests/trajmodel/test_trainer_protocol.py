@@ -135,3 +135,14 @@ def test_cli_rejects_bad_arguments_before_any_run(tmp_path, args, message):
     assert res.exit_code == 1, res.output
     assert message in res.output and "Traceback" not in res.output
     assert not wh.exists()  # nothing recorded
+
+
+def test_untrained_model_gets_one_validation_and_both_checkpoints(sim_warehouse):
+    rid = train(_cfg(sim_warehouse, model="cv"), progress=False)
+    run = get_run(sim_warehouse, rid)
+    assert (run["status"], run["stop_reason"], run["epochs_done"]) == ("finished", "max_epochs", 0)
+    rows = _metrics(sim_warehouse, rid)
+    assert [(r["step"], r["phase"]) for r in rows] == [("0", "val")]
+    assert float(rows[0]["loss"]) == pytest.approx(run["best_val_loss"], rel=1e-5) and run["best_val_loss"] > 0  # 6 digits
+    for name in ("best.pt", "last.pt"):
+        assert torch.load(run_dir(sim_warehouse, rid) / name, weights_only=True)["model"] == "cv"
