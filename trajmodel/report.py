@@ -137,9 +137,15 @@ def benchmark_rows(bench: dict | None) -> list[dict]:
     return rows
 
 
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
 def _interval(s: dict) -> str:
-    text = _num(s.get("value"))
-    if isinstance(s.get("low"), (int, float)) and isinstance(s.get("high"), (int, float)):
+    if not _finite(s.get("value")):
+        return "<span class='note'>no samples</span>"
+    text = _num(s["value"])
+    if _finite(s.get("low")) and _finite(s.get("high")):
         text += f"<br><span class='note'>[{_num(s['low'])}, {_num(s['high'])}]</span>"
     return text
 
@@ -215,7 +221,8 @@ def _maneuvers(bench: dict | None, why: str) -> str:
             for group, stat in (diff.get("rmse") or {}).items() if isinstance(diff.get("rmse"), dict) else []:
                 steps = _steps(stat)
                 if steps:
-                    sig = ["significant" if s.get("significant") else "not significant" for s in steps]
+                    sig = ["" if not _finite(s.get("value")) else "significant" if s.get("significant")
+                           else "not significant" for s in steps]
                     diffs.append(f"<tr><td>{_e(model)}</td><td>{_e(key[8:])}</td><td>{_e(group)}</td>"
                                  + "".join(f"<td class='num'>{_interval(s)}<br><span class='note'>{g}</span></td>"
                                            for s, g in zip(steps, sig)) + "</tr>")

@@ -75,6 +75,8 @@ def _open_in_chromium(page: Path, screenshot: Path) -> dict:
         state = driver.execute_script(
             "return {images: Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth]),"
             " models: Array.from(document.querySelectorAll('#comparison-sta tr[data-model]')).map(r => r.dataset.model),"
+            " benchmark_models: Array.from(document.querySelectorAll('#comparison-sta tr[data-benchmark-model]'))"
+            ".map(r => r.dataset.benchmarkModel),"
             " resources: performance.getEntriesByType('resource').map(e => e.name)}")
         state["console"] = [e for e in driver.get_log("browser") if e["level"] in ("SEVERE", "WARNING")]
         driver.save_screenshot(str(screenshot))
@@ -87,8 +89,11 @@ def _open_in_chromium(page: Path, screenshot: Path) -> dict:
 @pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER), reason="needs Debian's chromium and chromium-driver")
 def test_report_in_headless_chromium(sim_warehouse, tmp_path):
     runner = CliRunner()
-    res = runner.invoke(app, ["train-all", "--warehouse", str(sim_warehouse), "--epochs", "1", "--max-samples", "256",
-                              "--eval-samples", "300", "--models", "cv,physics-notebook,sta-lstm", "--no-progress"])
+    res = runner.invoke(app, ["train-all", "--warehouse", str(sim_warehouse), "--models", "physics-notebook",
+                              "--no-progress"])  # the feet row; nothing to train
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["benchmark", "--warehouse", str(sim_warehouse), "--models", "cv,sta-lstm", "--seeds", "1",
+                              "--budget", "0.05", "--n-boot", "100", "--no-progress"])
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["report", "--warehouse", str(sim_warehouse), "--device", "cpu"])
     assert res.exit_code == 0, res.output
@@ -106,6 +111,11 @@ def test_report_in_headless_chromium(sim_warehouse, tmp_path):
     for section in ("provenance", "comparison-sta", "rmse-sta", "maneuvers", "curves", "gallery", "attention"):
         assert f"id='{section}'" in text
     assert 'alt="spatial attention sta-lstm' in text and 'alt="scene keep lane"' in text
+    # the benchmark's sections: one row per model with intervals, the per-group table, the paired differences
+    assert sorted(state["benchmark_models"]) == ["cv", "sta-lstm"]
+    assert text.count("data-maneuver-model='cv'") == 5  # all, keep lane, left, right, braking
+    assert "id='differences'" in text and "significant" in text
+    assert "No data yet: no per-maneuver" not in text
     curves = list((sim_warehouse / "models").glob("*/metrics.csv"))  # written by trainings that log curves
     assert ('alt="training curves ' in text) == bool(curves)
     assert ("No data yet: no training curves" in text) == (not curves)
