@@ -1,16 +1,18 @@
 """Test helper: raw.trajectories tables built by hand (columns of schemas.raw.RAW_COLUMNS) in a fresh DuckDB file,
-plus a minimal raw.ingest_log, so the stages can run without the ingestion package."""
+plus a raw.ingest_log row per source file (all its columns), so the stages can run on rows that come from no file."""
 
 from __future__ import annotations
 
 import hashlib
+from datetime import datetime
 from pathlib import Path
 
 import duckdb
 import numpy as np
 import polars as pl
 
-from schemas.raw import DATASETS, RAW_COLUMNS
+from pipelines.ingest import INGEST_VERSION
+from schemas.raw import DATASETS, INGEST_LOG_COLUMNS, RAW_COLUMNS
 from schemas.warehouse import create_database
 
 _POLARS = {"TINYINT": pl.Int8, "SMALLINT": pl.Int16, "INTEGER": pl.Int32, "BIGINT": pl.Int64,
@@ -53,18 +55,19 @@ def write_raw(db_path: Path, rows: pl.DataFrame, layout: str = "fhwa-txt") -> Pa
         con.execute(f"create table raw.trajectories ({cols})")
         con.register("rows_in", raw)
         con.execute("insert into raw.trajectories select * from rows_in")
-        digests = (
+        log = (
             raw.group_by("source_file")
-            .agg(pl.len())
+            .agg(pl.len().alias("rows"), pl.col("dataset_id").unique().sort().cast(pl.String).str.join(","))
             .sort("source_file")
-            .with_columns(
-                sha256=pl.col("source_file").map_elements(
-                    lambda s: hashlib.sha256(s.encode()).hexdigest(), return_dtype=pl.String
-                )
-            )
         )
-        con.register("digests", digests)
-        con.execute("create table raw.ingest_log as select source_file, sha256, ? as layout from digests", [layout])
+        con.execute(f"create table raw.ingest_log ({', '.join(f'{c} {t}' for c, t in INGEST_LOG_COLUMNS.items())})")
+        for source_file, rows, dataset_ids in log.iter_rows():
+            digest = hashlib.sha256(source_file.encode()).hexdigest()  # a stand-in: these rows come from no file
+            con.execute(
+                f"insert into raw.ingest_log values ({', '.join('?' * len(INGEST_LOG_COLUMNS))})",
+                [source_file, digest, 0, layout, INGEST_VERSION, rows, 0, 0, rows, "", dataset_ids, 0.0,
+                 datetime(2026, 1, 1)],
+            )
     finally:
         con.close()
     return db_path
