@@ -46,6 +46,7 @@ from pipelines.layouts import (
     read_lines,
 )
 from pipelines.report import StageReport
+from pipelines.versions import code_files, code_hash
 from schemas.raw import (
     DATASETS,
     FREEWAY_LOCATIONS,
@@ -70,8 +71,9 @@ __all__ = [
     "plan_ingest",
 ]
 
-INGEST_VERSION = 1
-"""Bump when parsing changes what a file yields: files logged by an older version are parsed again."""
+INGEST_VERSION = code_hash(code_files(__name__))[:16]
+"""The parser's version, derived from its code (this module's import closure, pipelines.versions): a file
+logged by other parser code is parsed again."""
 
 CHUNK_LINES = 1_000_000  # lines typed at a time: bounds the memory of the text fields of a big combined CSV
 HEAD_BYTES = 64 * 1024

@@ -103,7 +103,7 @@ INGEST_LOG_COLUMNS: dict[str, str] = {
     "sha256": "VARCHAR",
     "size_bytes": "BIGINT",
     "layout": "VARCHAR",  # a key of LAYOUTS
-    "ingest_version": "INTEGER",  # parser version; a file parsed by an older version is parsed again
+    "ingest_version": "VARCHAR",  # hash of the parser code; a file parsed by other code is parsed again
     "rows_read": "BIGINT",  # data lines (blank lines and the header excluded)
     "rows_rejected": "BIGINT",  # lines with at least one reject
     "rows_skipped": "BIGINT",  # rows of non-freeway locations (combined CSV)
@@ -220,7 +220,7 @@ class IngestLog(pa.DataFrameModel):
     sha256: pl.String = pa.Field(str_matches=r"^[0-9a-f]{64}$")
     size_bytes: pl.Int64 = pa.Field(ge=1)
     layout: pl.String = pa.Field(isin=list(LAYOUTS))
-    ingest_version: pl.Int32 = pa.Field(ge=1)
+    ingest_version: pl.String = pa.Field(str_matches=r"^[0-9a-f]{16}$")
     rows_read: pl.Int64 = pa.Field(ge=0)
     rows_rejected: pl.Int64 = pa.Field(ge=0)
     rows_skipped: pl.Int64 = pa.Field(ge=0)
