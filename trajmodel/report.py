@@ -157,9 +157,14 @@ def _provenance(manifest: dict, folder: Path) -> str:
             ("data", data_source(manifest))]
     body = "<table>" + "".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in rows) + "</table>"
     if isinstance(prov, dict):
+        files = prov.get("files") if isinstance(prov.get("files"), list) else []
         body += "<h3>manifest provenance</h3><table>" + "".join(
             f"<tr><th>{_e(k)}</th><td>{_e(json.dumps(v) if isinstance(v, (dict, list)) else v)}</td></tr>"
-            for k, v in prov.items()) + "</table>"
+            for k, v in prov.items() if k != "files") + "</table>"
+        if files:
+            body += ("<table id='raw-files'><tr><th>raw file</th><th>bytes</th><th>SHA-256</th></tr>" + "".join(
+                f"<tr><td>{_e(f.get('name'))}</td><td class='num'>{_e(f'{b:,}' if isinstance(b := f.get('bytes'), int) else b)}"
+                f"</td><td><code>{_e(f.get('sha256'))}</code></td></tr>" for f in files if isinstance(f, dict)) + "</table>")
     else:
         body += _nodata("the split manifest has no 'provenance' record (a warehouse built before it was written); "
                         "rebuild with `ngsim etl` to record it")

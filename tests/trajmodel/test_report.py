@@ -46,6 +46,21 @@ def test_report_without_runs_says_what_is_missing(sim_warehouse):
     assert not list((sim_warehouse / "reports").glob(".*tmp"))
 
 
+def test_report_shows_the_manifest_provenance(sim_warehouse):
+    """The provenance block as the publisher builds it (pipelines.integrity.provenance) for real FHWA files."""
+    from pipelines.integrity import provenance
+    from schemas.warehouse import Warehouse
+
+    manifest_path = Warehouse(sim_warehouse).current_splits() / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["provenance"] = provenance([("trajectories-0400-0415.txt", "a1" * 32, 179_300_362)], None)
+    manifest_path.write_text(json.dumps(manifest))
+    page = build_report(sim_warehouse, "cpu").read_text()
+    assert "real NGSIM, 1 file(s): trajectories-0400-0415.txt" in page
+    assert "<td>trajectories-0400-0415.txt</td><td class='num'>179,300,362</td>" in page
+    assert "no &#x27;provenance&#x27; record" not in page
+
+
 def test_report_escapes_names_from_the_database(sim_warehouse):
     upsert_run(sim_warehouse, {"run_id": "<img src=x onerror=alert(1)>", "model": "cv<script>", "protocol": "sta",
                                "status": "finished", "epochs": 0, "epochs_done": 0, "n_params": 0})
