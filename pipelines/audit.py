@@ -132,3 +132,15 @@ def audit_step(db_path: Path, strict: bool) -> StageReport:
             "run without --strict to keep them (each is counted in the report), or fix the raw files"
         )
     return result.as_report()
+
+
+def enforce(reports: list[StageReport], strict: bool) -> None:
+    """SuspiciousData when ``strict`` and the audit row among ``reports`` (fresh or recorded) found something."""
+    if not strict:
+        return
+    for report in reports:
+        if report.stage == STAGE and report.notes:
+            found = "; ".join(f"{kind}: {n:,}" for kind, n in report.notes.items())
+            raise SuspiciousData(
+                f"--strict: the raw files hold suspicious data that the reference would keep: {found}; run "
+                "without --strict to keep them (each is counted in the report), or fix the raw files")

@@ -40,6 +40,12 @@ def etl(
         0.0, help="Combined CSV only: fraction of unparsable rows tolerated (FHWA files never tolerate one)."
     ),
     dask_address: Optional[str] = typer.Option(None, help="Run per-file tasks on this Dask scheduler."),
+    allow_partial: bool = typer.Option(
+        False, help="Publish even when fewer than the six datasets (or fewer than the warehouse has) are present."
+    ),
+    strict: bool = typer.Option(
+        False, help="Refuse suspicious raw data (conflicting rows, id reuse, frame gaps, overlaps) instead of counting it."
+    ),
 ) -> None:
     """Run the ngsim-etl flow in-process: ingest, stages, validated Parquet splits."""
     from pipelines.ingest import IngestError, list_raw_files
@@ -55,7 +61,8 @@ def etl(
 
     try:
         with prefect_api(warehouse, say=lambda line: typer.echo(line, err=True)):
-            out = run_etl_flow(raw, warehouse, max_reject_fraction, dask_address)
+            out = run_etl_flow(raw, warehouse, max_reject_fraction, dask_address, allow_partial=allow_partial,
+                               strict=strict)
     except EXPECTED_ERRORS as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)
@@ -77,11 +84,21 @@ def export_mat(
 def sql(
     query: Optional[str] = typer.Argument(None, help="A query; without one, an interactive prompt."),
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
+    out: Optional[Path] = typer.Option(None, help="Write the query's rows to this file (outside the warehouse)."),
+    format: str = typer.Option("csv", help="Format of --out: csv | parquet | json."),
 ) -> None:
-    """Query the last published warehouse; never blocks and is never blocked by a running flow."""
+    """Query the last published warehouse, read-only; never blocks and is never blocked by a running flow."""
     from pipelines.sqlshell import sql_command
 
-    sql_command(query=query, warehouse=warehouse)
+    sql_command(query=query, warehouse=warehouse, out=out, fmt=format)
+
+
+@app.command()
+def check(warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder.")) -> None:
+    """Verify a warehouse against its manifest's checksums and name what is damaged (exit 1 if anything is)."""
+    from pipelines.integrity import check_command
+
+    check_command(warehouse)
 
 
 @app.command()

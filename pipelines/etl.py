@@ -24,6 +24,7 @@ from typing import Any
 
 import duckdb
 
+from pipelines import audit, integrity
 from pipelines.config import EtlConfig
 from pipelines.ingest import ParsedFile, file_sha256, list_raw_files, load_parsed, parse_file, plan_ingest
 from pipelines.memory import tune_process_memory
@@ -159,6 +160,7 @@ def ingest_step(raw_dir: Path, db_path: Path, config: EtlConfig, key: str, parse
     by_file = {r.stage: r for r in loaded + plan.unchanged}
     reports = [by_file.pop(f"ingest:{n}") for n in plan.names if f"ingest:{n}" in by_file]
     reports += list(by_file.values())
+    reports.append(audit.audit_step(db_path, strict=False))  # recorded with the step: a skip keeps it
     record_step(db_path, INGEST, key, reports, INGEST_TABLES)
     return StepResult(INGEST, reports, key)
 
@@ -179,10 +181,10 @@ def publish_step(db_path: Path, warehouse_dir: Path, config: EtlConfig, key: str
     cached = cached_reports(db_path, PUBLISH, key)
     if cached is not None:
         try:
-            wh.current_splits()
-            return StepResult(PUBLISH, cached, key, skipped=True)
+            if not integrity.verify_splits(wh.current_splits()):  # every file as the manifest recorded it
+                return StepResult(PUBLISH, cached, key, skipped=True)
         except WarehouseError:
-            pass  # the split folder went missing: publish again
+            pass  # the split folder went missing or its pointer is damaged: publish again
     reports = publish_outputs(db_path, wh, config, key[:DATA_VERSION_CHARS])
     record_step(db_path, PUBLISH, key, reports, [])
     return StepResult(PUBLISH, reports, key)
@@ -240,12 +242,22 @@ def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: 
     entered = False
     try:
         with wh.lock("ngsim.duckdb", wait=False):
-            unchanged = unchanged_run(wh, keys)
+            # the published files are checked against the manifest's checksums before any skip is trusted
+            damaged_db, damaged_splits = integrity.published_damage(wh)
+            unchanged = None if damaged_db or damaged_splits else unchanged_run(wh, keys)
         if unchanged is not None:
+            audit.enforce(unchanged.reports, config.strict)
             return unchanged
-        with wh.building() as db:
+        if damaged_db or damaged_splits:
+            damage = integrity.damage_report(damaged_db, damaged_splits)
+            print("\n".join(f"warning: {note}" for note in damage.notes))
+            result.steps.append(StepResult(integrity.VERIFY_STAGE, [damage], ""))
+        with wh.building(fresh=bool(damaged_db)) as db:  # a damaged ngsim.duckdb is rebuilt from the raw files
             entered = True
             result.steps.append(runner.ingest(raw_dir, db, config, keys[INGEST]))
+            integrity.record_provenance(db, raw_dir)
+            integrity.check_datasets(db, wh, config.allow_partial)
+            audit.enforce(result.steps[-1].reports, config.strict)
             for stage in STAGES:
                 result.steps.append(runner.stage(stage, db, config, keys[stage.name]))
             result.steps.append(runner.publish(db, wh.root, config, keys[PUBLISH]))

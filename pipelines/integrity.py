@@ -29,6 +29,8 @@ from pathlib import Path
 
 import duckdb
 
+from pipelines.layouts import IngestError
+from pipelines.report import StageReport
 from schemas.raw import DATASETS
 from schemas.warehouse import Warehouse, WarehouseError
 
@@ -37,6 +39,11 @@ SIDECAR = ".ngsim-synth.json"
 PROVENANCE_TABLE = "meta.provenance"
 """One row (``provenance`` JSON) recorded by the ETL after ingestion, read by the publish step."""
 UNCHECKED_SCHEMAS = ("meta",)
+VERIFY_STAGE = "verify published warehouse"
+
+
+class DatasetsMissing(IngestError):
+    """A run that would publish fewer datasets than six, or than the published warehouse has."""
 
 
 def sha256_file(path: Path) -> str:
@@ -273,6 +280,48 @@ def verify_warehouse(warehouse_dir: Path) -> CheckReport:
         except duckdb.Error as exc:
             report.problems.append(f"{wh.eval_db_path} cannot be opened ({str(exc).splitlines()[0]})")
     return report
+
+
+def published_damage(wh: Warehouse) -> tuple[list[str], list[str]]:
+    """(problems of ngsim.duckdb, problems of the published splits) against the manifest, before a run
+    trusts any skip; both empty for a sound warehouse, and for one that has never been published."""
+    if not wh.db_path.exists() and not (wh.splits_root / "CURRENT").exists():
+        return [], []
+    manifest, why = published_manifest(wh)
+    splits = [why] if manifest is None else verify_splits(wh.current_splits(), manifest)
+    database = database_problems(wh.db_path, manifest) if wh.db_path.exists() else []
+    return database, splits
+
+
+def damage_report(database: list[str], splits: list[str]) -> StageReport:
+    """The report row that says what a run found damaged and rebuilds."""
+    notes = {f"damaged, rebuilt from the raw files: {p}": 1 for p in database}
+    notes.update({f"damaged, published again: {p}": 1 for p in splits})
+    return StageReport(VERIFY_STAGE, "ngsim.duckdb, splits/", len(notes), 0, {}, notes)
+
+
+def check_datasets(db_path: Path, wh: Warehouse, allow_partial: bool) -> None:
+    """DatasetsMissing when the build copy ``db_path`` (after ingestion) holds fewer than the six datasets or
+    drops one the published warehouse has, unless ``allow_partial``."""
+    if allow_partial:
+        return
+    con = duckdb.connect(str(db_path), read_only=True)
+    try:
+        present = {d["id"] for d in datasets_present(con)}
+    finally:
+        con.close()
+    manifest, _ = published_manifest(wh)
+    published = {d["id"] for d in (manifest or {}).get("datasets", []) if isinstance(d, dict) and "id" in d}
+    dropped = sorted(published - present)
+    missing = sorted(set(DATASETS) - present)
+    if not dropped and not missing:
+        return
+    def names(ids: list[int]) -> str:
+        return ", ".join(f"{ds} ({DATASETS[ds][0]} {DATASETS[ds][1]}, {DATASETS[ds][2]})" for ds in ids)
+    what = (f"would drop dataset(s) {names(dropped)} that the published warehouse {wh.root} holds"
+            if dropped else f"would publish {len(present)} of the 6 datasets; missing: {names(missing)}")
+    raise DatasetsMissing(f"the raw files {what}; put the missing files back in the raw folder, or pass "
+                          "--allow-partial to publish the datasets present (the manifest records which)")
 
 
 def check_command(warehouse: Path) -> CheckReport:

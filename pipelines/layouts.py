@@ -22,7 +22,7 @@ import duckdb
 import numpy as np
 import polars as pl
 
-from schemas.raw import DATAGOV_HEADER, FHWA_HEADER, LAYOUTS, RANGES, SOURCE_COLUMNS
+from schemas.raw import DATAGOV_HEADER, FHWA_HEADER, FREEWAY_LOCATIONS, LAYOUTS, RANGES, SOURCE_COLUMNS
 
 
 class IngestError(ValueError):
@@ -42,6 +42,10 @@ _INT_RANGES = {"TINYINT": (-(2**7), 2**7 - 1), "SMALLINT": (-(2**15), 2**15 - 1)
                "BIGINT": (-(2**53), 2**53)}
 # On freeway rows of the combined CSV these are empty (SOURCES.md), and FHWA files do not have them.
 NULLABLE = frozenset({"o_zone", "d_zone", "int_id", "section_id", "direction", "movement"})
+DATAGOV_LOCATIONS = (*FREEWAY_LOCATIONS, "lankershim", "peachtree")
+"""The Location values of the combined CSV (lower case): the two freeways, whose rows are kept, and the two
+arterials, whose rows are skipped and counted. Any other value is a reject: a garbled line must not pass as a
+location to skip."""
 REPLACEMENT_CHAR = "\ufffd"  # what the lossy UTF-8 reader puts in place of an invalid byte
 LINE_PREVIEW = 300
 
@@ -188,7 +192,8 @@ def read_clean(data: bytes, path: Path, layout: Layout) -> pl.DataFrame | None:
             lo, hi = _INT_RANGES[duck]
             checks.append(((pl.col(c) == pl.col(c).round()) & pl.col(c).is_between(lo, hi)).all().alias(f"int:{c}"))
     if layout.name == "datagov-csv":
-        checks.append((pl.col("location") != "").all().alias("location"))
+        checks.append(pl.col("location").str.strip_chars().str.to_lowercase().is_in(DATAGOV_LOCATIONS).all()
+                      .alias("location"))
     if not all(df.select(checks).row(0)):
         return None
     df = df.with_columns(pl.col(c).cast(POLARS_TYPES[_target_type(c)]) for c in layout.columns)
@@ -282,7 +287,11 @@ def _cell(col: str, tok: pl.Expr) -> tuple[pl.Expr, pl.Expr]:
     empty = tok == ""
     if duck == "VARCHAR":
         value = tok.str.to_lowercase()
-        reason = pl.when(empty).then(pl.lit("empty, expected a location name"))
+        reason = (
+            pl.when(empty).then(pl.lit("empty, expected a location name"))
+            .when(~value.is_in(DATAGOV_LOCATIONS))
+            .then(pl.lit(f"unknown location, expected one of {', '.join(DATAGOV_LOCATIONS)}"))
+        )
     elif duck == "DOUBLE":
         value = tok.cast(pl.Float64, strict=False)
         reason = (

@@ -20,6 +20,7 @@ import polars as pl
 import pyarrow.parquet as pq
 
 from pipelines.config import EtlConfig
+from pipelines.integrity import manifest_fields
 from pipelines.report import StageReport
 from pipelines.stages.common import StageError, Timer, connect, read_in_order, require_table, sql_text, validate
 from schemas.splits import (
@@ -190,6 +191,7 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
                 notes.update({f"{split} samples": samples[split].rows, f"{split} track rows": tracks[split].rows,
                               f"{split} vehicles": vehicles.height})
             _check_disjoint(vehicle_keys)
+            manifest.update(manifest_fields(con, staged))  # checksums, datasets present, provenance
             (staged / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         except BaseException:
             for f in files:

@@ -106,8 +106,9 @@ class Warehouse:
                 fcntl.flock(fh, fcntl.LOCK_UN)
 
     @contextmanager
-    def building(self, name: str = "ngsim.duckdb", *, wait: bool = False) -> Iterator[Path]:
-        """A private, writable copy of the published DuckDB file ``name``, published atomically on success.
+    def building(self, name: str = "ngsim.duckdb", *, wait: bool = False, fresh: bool = False) -> Iterator[Path]:
+        """A private, writable copy of the published DuckDB file ``name`` (an empty database when ``fresh``, e.g.
+        because the published one is damaged), published atomically on success.
 
         On an exception the copy is deleted and the published file stays as it was. Callers open their own
         short-lived connections on the yielded path and must close them before the block ends.
@@ -116,7 +117,7 @@ class Warehouse:
         with self.lock(name, wait=wait):
             self._sweep(name)
             work = self.build_dir / f"{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
-            if published.exists():
+            if published.exists() and not fresh:
                 shutil.copyfile(published, work)
             else:
                 create_database(work)

@@ -155,10 +155,14 @@ def ngsim_etl(
     warehouse_dir: str = DEFAULT_WAREHOUSE,
     max_reject_fraction: float = 0.0,
     protocol: str = "reference",
+    allow_partial: bool = False,
+    strict: bool = False,
 ) -> dict:
-    """Raw NGSIM files in ``raw_dir`` -> the warehouse tables and Parquet splits in ``warehouse_dir``."""
+    """Raw NGSIM files in ``raw_dir`` -> the warehouse tables and Parquet splits in ``warehouse_dir``.
+    ``allow_partial`` publishes fewer than six datasets; ``strict`` refuses suspicious raw data."""
     quiet_expected_tracebacks()
-    config = EtlConfig(max_reject_fraction=max_reject_fraction, protocol=protocol)
+    config = EtlConfig(max_reject_fraction=max_reject_fraction, protocol=protocol, allow_partial=allow_partial,
+                       strict=strict)
     result = run_sequence(Path(raw_dir), Path(warehouse_dir), config, PrefectRunner())
     md = report_markdown(result)
     if result.skipped:
@@ -169,7 +173,7 @@ def ngsim_etl(
 
 
 def run_etl_flow(raw: Path, warehouse: Path, max_reject_fraction: float = 0.0,
-                 dask_address: str | None = None) -> dict:
+                 dask_address: str | None = None, allow_partial: bool = False, strict: bool = False) -> dict:
     """Runs ngsim-etl in this process (its parse tasks on the Dask scheduler at ``dask_address`` if given)."""
     quiet_expected_tracebacks()
     runner_flow = ngsim_etl
@@ -178,7 +182,7 @@ def run_etl_flow(raw: Path, warehouse: Path, max_reject_fraction: float = 0.0,
 
         runner_flow = ngsim_etl.with_options(task_runner=DaskTaskRunner(address=dask_address))
     return runner_flow(raw_dir=str(Path(raw).resolve()), warehouse_dir=str(Path(warehouse).resolve()),
-                       max_reject_fraction=max_reject_fraction)
+                       max_reject_fraction=max_reject_fraction, allow_partial=allow_partial, strict=strict)
 
 
 def print_report(out: dict, warehouse: Path) -> None:

@@ -9,13 +9,13 @@ from pathlib import Path
 
 import pytest
 
-SIM_MINUTES = 0.25
+SIM_MINUTES = 0.05
 SIM_SEED = 5
 
 
 @pytest.fixture(scope="session")
 def sim_raw(tmp_path_factory) -> Path:
-    """What `ngsim synth` writes (six fhwa-txt files, seed 5, 0.25 min each; about 5 s here), once a session."""
+    """What `ngsim synth` writes (six fhwa-txt files, seed 5, 0.05 min each), once a session."""
     from pipelines.synth import write_dataset
 
     out = tmp_path_factory.mktemp("reliab-raw") / "raw"

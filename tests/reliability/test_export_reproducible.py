@@ -49,3 +49,13 @@ def test_export_mat_on_a_broken_splits_pointer_is_a_clear_error(warehouse_copy, 
     assert e.value.exit_code == 1
     err = capsys.readouterr().err
     assert "error: export-mat" in err and "CURRENT" in err and "ngsim etl" in err, err
+
+
+def test_export_mat_on_a_damaged_split_file_names_it(warehouse_copy, tmp_path, capsys):
+    samples = Warehouse(warehouse_copy).current_splits() / "val" / "samples.parquet"
+    samples.write_bytes(samples.read_bytes()[:100])
+    with pytest.raises(typer.Exit):
+        export_mat_command(warehouse_copy, tmp_path / "mat")
+    err = capsys.readouterr().err
+    assert "val/samples.parquet" in err and "damaged" in err, err
+    assert not (tmp_path / "mat" / "ValSet.mat").exists()

@@ -1,0 +1,163 @@
+"""The published warehouse carries its own checksums: `ngsim check` names what is damaged, and the next ETL run
+notices the damage before it trusts a skip and rebuilds what was damaged, saying so; the manifest records the
+datasets present and where the data came from. No dataset disappears without an error."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import duckdb
+import pytest
+import typer
+
+from pipelines.audit import SuspiciousData
+from pipelines.config import EtlConfig
+from pipelines.etl import run_sequence
+from pipelines.integrity import (
+    SIDECAR, VERIFY_STAGE, DatasetsMissing, check_command, provenance, sha256_file, verify_warehouse,
+)
+from schemas.raw import DATASETS
+from schemas.warehouse import Warehouse
+from tests.reliability.conftest import tree_hashes
+
+
+def _parquet(wh):
+    folder = Warehouse(wh).current_splits()
+    return {k: v for k, v in tree_hashes(folder).items() if k.endswith(".parquet")}
+
+
+def _flip_byte(path, at):
+    data = bytearray(path.read_bytes())
+    data[at] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _delete_dataset_4(wh):  # what `ngsim sql` could do before it was sandboxed
+    con = duckdb.connect(str(wh / "ngsim.duckdb"))
+    con.execute("delete from raw.trajectories where dataset_id = 4")
+    con.close()
+
+
+DAMAGE = {
+    "rows deleted": (_delete_dataset_4, "table raw.trajectories has"),
+    "database clobbered": (lambda wh: (wh / "ngsim.duckdb").write_bytes(b"1\n\n\n"), "cannot be opened as a DuckDB"),
+    "table altered": (lambda wh: duckdb.connect(str(wh / "ngsim.duckdb")).execute(
+        "update staging.trajectories set local_y = local_y + 1 where vehicle_id = 3").close(), "other contents"),
+    "pointer clobbered": (lambda wh: (wh / "splits" / "CURRENT").write_bytes(b"1\n"), "CURRENT"),
+    "manifest clobbered": (lambda wh: (Warehouse(wh).current_splits() / "manifest.json").write_text("{"),
+                           "manifest.json is damaged"),
+    "parquet changed": (lambda wh: _flip_byte(Warehouse(wh).current_splits() / "train" / "tracks.parquet", 200),
+                        "train/tracks.parquet: its sha256 differs"),
+    "parquet removed": (lambda wh: (Warehouse(wh).current_splits() / "test" / "samples.parquet").unlink(),
+                        "test/samples.parquet is missing"),
+}
+
+
+def test_the_manifest_records_checksums_datasets_and_provenance(built_warehouse, sim_raw):
+    wh = Warehouse(built_warehouse)
+    manifest = wh.splits_manifest()
+    files = manifest["checksums"]["files"]
+    assert len(files) == 9
+    for rel, want in files.items():
+        assert sha256_file(wh.current_splits() / rel) == want["sha256"]
+    assert {"raw.trajectories", "staging.trajectories", "features.neighbour_grid", "splits.vehicles"} <= set(
+        manifest["checksums"]["tables"])
+    assert [d["id"] for d in manifest["datasets"]] == list(DATASETS)
+    prov = manifest["provenance"]
+    assert sorted(f["name"] for f in prov["files"]) == sorted(p.name for p in sim_raw.glob("*.txt"))
+    for f in prov["files"]:
+        assert f["sha256"] == sha256_file(sim_raw / f["name"]) and f["bytes"] == (sim_raw / f["name"]).stat().st_size
+    report = verify_warehouse(wh.root)
+    assert report.ok, report.problems
+
+
+def test_ngsim_synth_output_is_recorded_as_simulated(built_warehouse, sim_raw):
+    if not (sim_raw / SIDECAR).exists():
+        pytest.skip(f"`ngsim synth` does not write {SIDECAR} in this tree yet (issue 10), so no run can be "
+                    "recorded as simulated")
+    prov = Warehouse(built_warehouse).splits_manifest()["provenance"]
+    assert prov["source"] == "simulator", prov
+    assert prov["simulator"]["seed"] == 5 and prov["simulator"]["minutes"] == 0.05 and prov["simulator"]["version"]
+
+
+def test_provenance_is_simulator_only_when_every_file_matches_the_sidecar():
+    files = [("a.txt", "1" * 64, 10), ("b.txt", "2" * 64, 20)]
+    sidecar = {"generator": "ngsim synth", "version": "x", "seed": 3, "minutes": 1.0,
+               "files": {"a.txt": "1" * 64, "b.txt": "2" * 64}}
+    assert provenance(files, sidecar)["simulator"] == {"seed": 3, "minutes": 1.0, "version": "x"}
+    assert provenance(files, {**sidecar, "files": {"a.txt": "1" * 64, "b.txt": "3" * 64}})["source"] == "real"
+    assert provenance(files, {**sidecar, "files": {"a.txt": "1" * 64}})["source"] == "real"
+    assert provenance(files, None) == {"source": "real", "simulator": None, "files": [
+        {"name": "a.txt", "sha256": "1" * 64, "bytes": 10}, {"name": "b.txt", "sha256": "2" * 64, "bytes": 20}]}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("damage", list(DAMAGE))
+def test_check_names_the_damage_and_the_next_run_rebuilds_it(warehouse_copy, built_warehouse, sim_raw, damage,
+                                                              capsys):
+    clean_parquet = _parquet(built_warehouse)
+    clean_tables = Warehouse(built_warehouse).splits_manifest()["checksums"]["tables"]
+    check_command(warehouse_copy)  # sound: no exit
+    harm, needle = DAMAGE[damage]
+    harm(warehouse_copy)
+    with pytest.raises(typer.Exit):
+        check_command(warehouse_copy)
+    err = capsys.readouterr().err
+    assert "DAMAGED" in err and needle in err, err
+
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig())
+    verify = [r for r in result.reports if r.stage == VERIFY_STAGE]
+    assert verify and any(needle in note for note in verify[0].notes), result.reports
+    assert "warning: damaged" in capsys.readouterr().out
+    assert verify_warehouse(warehouse_copy).ok
+    assert _parquet(warehouse_copy) == clean_parquet
+    tables = Warehouse(warehouse_copy).splits_manifest()["checksums"]["tables"]
+    volatile = "raw.ingest_log"  # it records when and how fast each file was parsed
+    assert tables[volatile]["rows"] == clean_tables[volatile]["rows"]
+    assert {k: v for k, v in tables.items() if k != volatile} == {
+        k: v for k, v in clean_tables.items() if k != volatile}
+    again = run_sequence(sim_raw, warehouse_copy, EtlConfig())  # and now every step is trusted again
+    assert len(again.skipped) == len(again.steps)
+
+
+@pytest.mark.slow
+def test_a_run_that_would_drop_datasets_stops_unless_allowed(warehouse_copy, sim_raw, tmp_path):
+    before = tree_hashes(warehouse_copy)
+    raw = shutil.copytree(sim_raw, tmp_path / "raw")
+    (raw / DATASETS[4][2]).unlink()
+    with pytest.raises(DatasetsMissing, match=r"would drop dataset\(s\) 4 \(i-80 0400-0415.*--allow-partial"):
+        run_sequence(raw, warehouse_copy, EtlConfig())
+    assert tree_hashes(warehouse_copy) == before  # nothing published
+
+    only_i80 = tmp_path / "i80"
+    only_i80.mkdir()
+    for ds in (4, 5, 6):
+        shutil.copy(sim_raw / DATASETS[ds][2], only_i80)
+    fresh = tmp_path / "fresh"
+    with pytest.raises(DatasetsMissing, match=r"would publish 3 of the 6 datasets; missing: 1 \(us-101"):
+        run_sequence(only_i80, fresh, EtlConfig())
+    run_sequence(only_i80, fresh, EtlConfig(allow_partial=True))
+    manifest = Warehouse(fresh).splits_manifest()
+    assert [d["id"] for d in manifest["datasets"]] == [4, 5, 6]
+    assert any("3 of the 6 datasets" in n for n in verify_warehouse(fresh).notes)
+
+
+@pytest.mark.slow
+def test_strict_refuses_suspicious_raw_data_that_a_default_run_counts(sim_raw, tmp_path):
+    raw = shutil.copytree(sim_raw, tmp_path / "raw")
+    victim = raw / DATASETS[2][2]
+    lines = victim.read_text().splitlines(keepends=True)
+    fields = lines[9].split()
+    fields[4] = f"{float(fields[4]) + 2.5:.3f}"  # the same vehicle and frame as line 10, 2.5 ft further right
+    victim.write_text("".join(lines) + "  ".join(fields) + "\n")
+    where = f"{victim.name}:10"
+    with pytest.raises(SuspiciousData, match=r"--strict.*conflicting rows on one .*" + where):
+        run_sequence(raw, tmp_path / "strict", EtlConfig(strict=True))
+    assert not (tmp_path / "strict" / "splits").exists()
+    result = run_sequence(raw, tmp_path / "default", EtlConfig())
+    audit = next(r for r in result.reports if r.stage == "audit raw data")
+    assert any(k.startswith("conflicting rows") and where in k for k in audit.notes), audit.notes
+    assert json.loads((Warehouse(tmp_path / "default").current_splits() / "manifest.json").read_text())["datasets"]
+    with pytest.raises(SuspiciousData):  # a strict re-run refuses the recorded findings too, even with no change
+        run_sequence(raw, tmp_path / "default", EtlConfig(strict=True))
