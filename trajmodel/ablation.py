@@ -66,7 +66,7 @@ def run_ablation(cfg: BenchmarkConfig, *, variants: list[tuple[str, dict]] | Non
         losses = [r["best_val_loss"] for r in runs if r["best_val_loss"] is not None]
         score = float(np.mean(losses)) if losses else float("inf")
         rows.append({"variant": name, "options": options, "runs": runs, "val_loss": score,
-                     "val_loss_sd": float(np.std(losses, ddof=1)) if len(losses) > 1 else 0.0})
+                     "val_loss_sd": float(np.std(losses, ddof=1)) if len(losses) > 1 else None})
         log(f"hybrid {name}: best validation loss {score:.4f} ft^2 (mean of {len(losses)} seed(s))")
     winner = min(rows, key=lambda r: r["val_loss"])
     for r in rows:
@@ -108,9 +108,11 @@ def conclusion(result: dict) -> str:
     worse = [h for h, v, s in zip(result["horizon_s"], d["value"], d["significant"]) if v > 0 and s]
     if result["beats_baseline_at_every_step"]:
         return f"The selected hybrid ({sel}) beats {base} at every step, each interval of the difference excluding 0."
+    rest = len(result["horizon_s"]) - len(better) - len(worse)
     return (f"The selected hybrid ({sel}) does NOT beat {base} at every step with the interval excluding 0: "
             f"significantly better at {', '.join(f'{h:g} s' for h in better) or 'no step'}, significantly worse at "
-            f"{', '.join(f'{h:g} s' for h in worse) or 'no step'}, not significant elsewhere.")
+            f"{', '.join(f'{h:g} s' for h in worse) or 'no step'}"
+            + (f", not significant at the other {rest} step(s)." if rest else "."))
 
 
 def markdown(result: dict) -> str:
@@ -124,7 +126,8 @@ def markdown(result: dict) -> str:
              "|---|---|---:|---:|---|---|"]
     for r in result["variants"]:
         opts = ", ".join(f"{k}={v}" for k, v in r["options"].items())
-        lines.append(f"| {r['variant']} | {opts} | {r['val_loss']:.4f} | {r['val_loss_sd']:.4f} | {stopped_by(r['runs'])} | "
+        sd = "n/a (1 seed)" if r["val_loss_sd"] is None else f"{r['val_loss_sd']:.4f}"
+        lines.append(f"| {r['variant']} | {opts} | {r['val_loss']:.4f} | {sd} | {stopped_by(r['runs'])} | "
                      f"{'**selected**' if r['selected'] else ''} |")
     label = f"hybrid[{sel}]"
     d = result["models"][label][f"diff_vs_{base}"]["rmse"]["all"]

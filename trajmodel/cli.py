@@ -298,7 +298,8 @@ def ablate(
         res = run_ablation(cfg, progress=progress, log=console.print)
     except _handled() as err:
         _fail(err)
-    rows = [[r["variant"], f"{r['val_loss']:.4f}", f"{r['val_loss_sd']:.4f}", r["runs"][0]["stop_reason"] or "",
+    rows = [[r["variant"], f"{r['val_loss']:.4f}", "n/a" if r["val_loss_sd"] is None else f"{r['val_loss_sd']:.4f}",
+             r["runs"][0]["stop_reason"] or "",
              "selected" if r["selected"] else ""] for r in res["variants"]]
     _print_table("hybrid variants: best validation loss (ft^2), mean over seeds", ["variant", "val loss", "SD", "stopped by", ""], rows)
     console.print(conclusion(res))

@@ -23,6 +23,13 @@ Where the paper is silent, the choices (each an option; the alternatives were tr
   attends over already carry their order); True adds the sinusoidal encoding of the 16 steps.
 - ``dropout`` 0.0 in the Transformer layer (short training runs; torch's default 0.1 is the alternative),
   ``layers`` 1 Transformer layer (MIAT, the authors' follow-up, used 1; spec 4.7), post-norm as torch's default.
+What we chose, and how: the defaults above (pool "last", grid "attn", no positional encoding, dropout 0, 1 layer)
+are the validation winner of ``trajmodel ablate`` (trajmodel/ablation.py: each choice changed alone, selected on
+the best validation MSE only). Measured 2026-12-16 on the demo warehouse (data_version 5af5a7ff54b53c7b), 1 seed,
+67 s of CPU training per variant on a heavily loaded 2-core machine (35-90 samples/s, so 2-6 k samples each): best
+validation MSE (ft^2) base 38.3, pos_enc 51.4, pool mean 59.1, pool attn 71.4, dropout 0.1 87.5, grid flatten
+113.2, layers 2 146.9, grid conv 164.0. Runs that short rank how fast a variant starts to learn more than what it
+can learn; ``trajmodel ablate --budget 0 --recipe reference`` (a GPU) is the full check.
 Attention returned: ``temporal`` (B, 16) the target's step-t query over its 16 steps (mean over heads) or the
 pooling weights when ``pool="attn"``; ``nbr_temporal`` (Nn, 16) the same for neighbours; ``spatial`` (B, 40) in
 STA-LSTM's slot order (j = cell * 3 + lane, 39 = target) when ``grid="attn"``.
