@@ -31,6 +31,7 @@ class FixtureServer:
         self.cut: dict[str, int] = {}
         self.status: dict[str, int] = {}
         self.ignore_range = False
+        self.chunked = False
         self.requests: list[tuple[str, str | None]] = []
         server = self
 
@@ -49,6 +50,19 @@ class FixtureServer:
                     self.send_error(404)
                     return
                 body = server.files[name]
+                if server.chunked:  # like a generated API response: no Content-Length, no Range
+                    self.send_response(200)
+                    self.send_header("Transfer-Encoding", "chunked")
+                    self.end_headers()
+                    cut = server.cut.pop(name, None)
+                    payload = body if cut is None else body[:cut]
+                    for i in range(0, len(payload), 4096):
+                        part = payload[i:i + 4096]
+                        self.wfile.write(f"{len(part):x}\r\n".encode() + part + b"\r\n")
+                    if cut is None:
+                        self.wfile.write(b"0\r\n\r\n")
+                    self.close_connection = True
+                    return
                 start = 0
                 if rng and not server.ignore_range:
                     start = int(rng.removeprefix("bytes=").split("-")[0])
@@ -146,6 +160,21 @@ def test_server_ignoring_range_restarts_from_zero(tmp_path):
         rep = download(tmp_path, files, "datagov", progress=False)
         assert rep.actions == [("ngsim-i-80.csv", "downloaded", len(body))]
     assert (tmp_path / "ngsim-i-80.csv").read_bytes() == body
+
+
+def test_api_response_without_length_cut_midway_is_an_interruption(tmp_path):
+    body = _csv_bytes(3000)
+    with FixtureServer({"ngsim-us-101.csv": body}) as srv:
+        srv.chunked = True
+        srv.cut["ngsim-us-101.csv"] = 20_480
+        files = (RemoteFile("ngsim-us-101.csv", f"{srv.url}/ngsim-us-101.csv", rows=3000),)
+        with pytest.raises(DownloadError, match=r"ngsim-us-101.csv: the transfer from .* was interrupted after [\d,]+ "
+                                                r"bytes \(IncompleteRead\)"):
+            download(tmp_path, files, "datagov", progress=False)
+        assert not (tmp_path / "ngsim-us-101.csv").exists()
+        rep = download(tmp_path, files, "datagov", progress=False)
+        assert rep.actions == [("ngsim-us-101.csv", "downloaded", len(body))] and rep.warnings == []
+    assert (tmp_path / "ngsim-us-101.csv").read_bytes() == body
 
 
 def test_checksum_mismatch_is_an_error_and_the_file_is_not_published(tmp_path):
