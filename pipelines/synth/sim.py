@@ -68,7 +68,7 @@ LC_THRESHOLD = 1.3
 """MOBIL threshold of a discretionary change, m/s² (with LC_NOISE it sets the rate of discretionary changes)."""
 LC_NOISE = 0.2
 """Scale of the logistic noise on a discretionary lane-change score, m/s²."""
-LEFT_BIAS = 0.45
+LEFT_BIAS = 0.5
 AUX_PENALTY = 0.3
 HOV_TIME_GAP_FACTOR = 0.75
 LC_BASE_S = 4.0
