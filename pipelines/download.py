@@ -207,19 +207,29 @@ def fetch(remote: RemoteFile, dest: Path,
             total = None if length is None else start + length
             on_bytes(0, total)
             received = 0
-            with open(part, "r+b" if start else "wb") as out:
-                out.seek(start)
-                out.truncate()
-                try:
-                    while chunk := resp.read(CHUNK_BYTES):
+            try:
+                with open(part, "r+b" if start else "wb") as out:
+                    if start:  # drop anything past the bytes the server confirmed ('wb' already truncates)
+                        out.seek(start)
+                        out.truncate()
+                    while True:
+                        try:
+                            chunk = resp.read(CHUNK_BYTES)
+                        except (http.client.IncompleteRead, ConnectionError, socket.timeout, TimeoutError,
+                                OSError) as exc:
+                            raise DownloadError(
+                                f"{remote.name}: the transfer from {remote.url} was interrupted after "
+                                f"{start + received:,}{'' if total is None else f' of {total:,}'} bytes "
+                                f"({type(exc).__name__}); run the same command again to resume from {part.name}"
+                            ) from None
+                        if not chunk:
+                            break
                         out.write(chunk)
                         received += len(chunk)
                         on_bytes(len(chunk), total)
-                except (http.client.IncompleteRead, ConnectionError, socket.timeout, TimeoutError, OSError) as exc:
-                    raise DownloadError(
-                        f"{remote.name}: the transfer from {remote.url} was interrupted after {start + received:,}"
-                        f"{'' if total is None else f' of {total:,}'} bytes ({type(exc).__name__}); run the same "
-                        f"command again to resume from {part.name}") from None
+            except OSError as exc:  # opening, writing or closing the partial file (reading raised DownloadError)
+                raise DownloadError(f"{remote.name}: cannot write {part} ({exc.strerror or exc}); free space or "
+                                    f"choose another --raw folder, then run again to resume") from None
             if total is not None and start + received < total:
                 raise DownloadError(f"{remote.name}: the transfer from {remote.url} ended after {start + received:,} "
                                     f"of {total:,} bytes; run the same command again to resume from {part.name}")

@@ -177,6 +177,14 @@ def test_api_response_without_length_cut_midway_is_an_interruption(tmp_path):
     assert (tmp_path / "ngsim-us-101.csv").read_bytes() == body
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_a_full_disk_is_a_clear_error(tmp_path):
+    with FixtureServer({"a.csv": _csv_bytes(100)}) as srv:
+        (tmp_path / "a.csv.part").symlink_to("/dev/full")  # every write fails with ENOSPC
+        with pytest.raises(DownloadError, match=r"a.csv: cannot write .*a.csv.part \(No space left on device\)"):
+            download(tmp_path, (_remote(srv, "a.csv"),), "datagov", progress=False)
+
+
 def test_checksum_mismatch_is_an_error_and_the_file_is_not_published(tmp_path):
     body = _csv_bytes(100)
     with FixtureServer({"US-101-LosAngeles-CA.zip": body}) as srv:
