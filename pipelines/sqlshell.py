@@ -86,7 +86,7 @@ def checked_statements(sql: str) -> list[str]:
         what = kind.name.replace("_", " ")
         where = f"statement {number} of {len(statements)}, " if len(statements) > 1 else ""
         raise SqlRefused(
-            f"refused a {what} statement ({where}{text[:60]!r}): `ngsim sql` is read-only and runs only queries (SELECT, WITH, "
+            f"{what} statement refused ({where}{text[:60]!r}): `ngsim sql` is read-only and runs only queries (SELECT, WITH, "
             "FROM, DESCRIBE, SHOW, SUMMARIZE, EXPLAIN); it attaches nothing, copies, exports, sets, installs or "
             "loads nothing. To save a result, pass --out FILE --format csv|parquet|json"
         )
