@@ -131,9 +131,13 @@ def read_manifest(raw_dir: Path) -> dict:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise DownloadError(f"{path}: not a readable download manifest ({exc}); delete it to start over") from None
-    if not isinstance(data, dict) or not isinstance(data.get("files"), dict):
-        raise DownloadError(f"{path}: expected a JSON object with a 'files' object; delete it to start over")
-    data.setdefault("extracted", {})
+    if isinstance(data, dict):
+        data.setdefault("extracted", {})
+    if not (isinstance(data, dict) and all(isinstance(data.get(k), dict) and
+                                           all(isinstance(v, dict) for v in data[k].values())
+                                           for k in ("files", "extracted"))):
+        raise DownloadError(f"{path}: expected a JSON object whose 'files' and 'extracted' map file names to "
+                            f"objects; delete it to start over")
     return data
 
 

@@ -288,6 +288,9 @@ def test_manifest_of_another_source_or_corrupt_is_refused(tmp_path):
     (tmp_path / MANIFEST_NAME).write_text(json.dumps({"source": "fhwa", "files": {}}))
     with pytest.raises(DownloadError, match="holds the 'fhwa' download"):
         download(tmp_path, (), "datagov", progress=False)
+    (tmp_path / MANIFEST_NAME).write_text(json.dumps({"source": "datagov", "files": {"a.csv": [1, 2]}}))
+    with pytest.raises(DownloadError, match="map file names to objects"):
+        download(tmp_path, (), "datagov", progress=False)
     (tmp_path / MANIFEST_NAME).write_text("{not json")
     with pytest.raises(DownloadError, match="not a readable download manifest"):
         download(tmp_path, (), "datagov", progress=False)
