@@ -15,6 +15,18 @@ Printed per model: samples/s of each path, the ratio, and the mean training loss
 steps (ft^2; the two follow the same batches from the same weights, so they agree unless flushing changed
 something), with the load average before and after. On CUDA (when available) our path is also timed on the
 device: the split's tensors on the GPU, bf16 autocast, at the batch sizes of ``--cuda-batches``.
+
+Measured 2026-12-16 on the shared 2-core CPU (no GPU lent), demo warehouse /work/demo-wh (data_version
+5af5a7ff54b53c7b, 1,253,161 train samples), ``--steps 15 --warmup 200``, 1 thread (the free-core default at a load
+average of 11.7 -> 15.2 from five other jobs; absolute rates are therefore low, the ratio is the result):
+
+    model        ours/s  ref/s  ratio  loss ours = ref (ft^2)
+    hybrid          182     70   2.6x   4.091   (below the 3x goal: its Transformer feed-forward dominates)
+    sta-lstm        448    100   4.5x   2.117
+    cs-lstm         314     51   6.2x   1.410
+    cs-lstm-m       263     46   5.8x   1.939
+    sa-lstm         187     32   5.8x   1.687
+    naive-lstm      741    179   4.1x   4.865
 """
 
 from __future__ import annotations

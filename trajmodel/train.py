@@ -99,7 +99,7 @@ def _check_int(name: str, option: str, value, minimum: int, allow_none: bool = F
     if value is None and allow_none:
         return
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        none = " or None" if allow_none else ""
+        none = " (or unset)" if allow_none else ""
         raise ValueError(f"{name} ({option}) must be an integer >= {minimum}{none}, not {value!r}")
 
 
@@ -112,7 +112,7 @@ def _check_float(name: str, option: str, value, low: float, high: float = math.i
     if not ok:
         bound = f"> {low:g}" if low_open else f">= {low:g}"
         upper = "" if high == math.inf else f" and <= {high:g}"
-        none = " or None" if allow_none else ""
+        none = " (or unset)" if allow_none else ""
         raise ValueError(f"{name} ({option}) must be a finite number {bound}{upper}{none}, not {value!r}")
 
 
@@ -413,6 +413,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, stop
             best_val_loss=state.best_val_loss, best_step=state.best_step,
         )
         upsert_run(wh_dir, run_row)
+        if finished:
+            best = "none" if state.best_val_loss is None else f"{state.best_val_loss:.4f} at step {state.best_step}"
+            console.print(f"{cfg.model} stopped by {state.stop_reason} after {state.step} steps, {state.samples:,} samples, "
+                          f"{state.train_seconds:.0f} s; best validation loss {best} (best.pt)")
     if world > 1:
         dist.barrier()
     return cfg.run_id
