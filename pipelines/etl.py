@@ -160,7 +160,8 @@ def ingest_step(raw_dir: Path, db_path: Path, config: EtlConfig, key: str, parse
     by_file = {r.stage: r for r in loaded + plan.unchanged}
     reports = [by_file.pop(f"ingest:{n}") for n in plan.names if f"ingest:{n}" in by_file]
     reports += list(by_file.values())
-    reports.append(audit.audit_step(db_path, strict=False))  # recorded with the step: a skip keeps it
+    reports.append(integrity.datasets_report(db_path))  # both recorded with the step: a skip keeps them
+    reports.append(audit.audit_step(db_path, strict=False))
     record_step(db_path, INGEST, key, reports, INGEST_TABLES)
     return StepResult(INGEST, reports, key)
 

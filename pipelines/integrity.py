@@ -21,7 +21,6 @@ rebuilt from the raw files, damaged splits are published again).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import stat
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import duckdb
 
+from pipelines.ingest import file_sha256
 from pipelines.layouts import IngestError
 from pipelines.report import StageReport
 from schemas.raw import DATASETS
@@ -40,18 +40,14 @@ PROVENANCE_TABLE = "meta.provenance"
 """One row (``provenance`` JSON) recorded by the ETL after ingestion, read by the publish step."""
 UNCHECKED_SCHEMAS = ("meta",)
 VERIFY_STAGE = "verify published warehouse"
+PUBLISHED_SAMPLES = {"train": 5_922_867, "val": 859_769, "test": 1_505_756}
+"""Sample counts of the CS-LSTM preprocessing of the six FHWA US-101/I-80 files (MIAT paper §IV-A; see
+/work/shared/spec/reference-preprocessing.md 2.7): a real warehouse of the reference protocol must match them."""
+DATASETS_STAGE = "datasets present"
 
 
 class DatasetsMissing(IngestError):
     """A run that would publish fewer datasets than six, or than the published warehouse has."""
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(1 << 22):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _quote(name: str) -> str:
@@ -81,7 +77,7 @@ def table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, dict]:
 
 def file_checksums(folder: Path) -> dict[str, dict]:
     """``{"<relative path>": {"sha256", "bytes"}}`` of every Parquet file under a split folder."""
-    return {str(p.relative_to(folder)): {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+    return {str(p.relative_to(folder)): {"sha256": file_sha256(p), "bytes": p.stat().st_size}
             for p in sorted(folder.rglob("*.parquet"))}
 
 
@@ -157,6 +153,9 @@ class CheckReport:
     notes: list[str] = field(default_factory=list)
     database_damaged: bool = False
     splits_damaged: bool = False
+    benchmark: list[str] = field(default_factory=list)
+    """How a real warehouse's sample counts differ from :data:`PUBLISHED_SAMPLES` (empty = they match or were
+    not compared; :attr:`notes` says which)."""
 
     @property
     def ok(self) -> bool:
@@ -187,7 +186,7 @@ def verify_splits(folder: Path, manifest: dict | None = None) -> list[str]:
             problems.append(f"{path} is not a regular file")
         elif st.st_size != want.get("bytes"):
             problems.append(f"{path} has {st.st_size:,} bytes, the manifest says {want.get('bytes'):,}")
-        elif sha256_file(path) != want.get("sha256"):
+        elif file_sha256(path) != want.get("sha256"):
             problems.append(f"{path}: its sha256 differs from the manifest's (the file was changed)")
     for path in sorted(folder.rglob("*.parquet")):
         if str(path.relative_to(folder)) not in expected:
@@ -264,6 +263,7 @@ def verify_warehouse(warehouse_dir: Path) -> CheckReport:
             missing = [f"{ds} ({' '.join(DATASETS[ds][:2])})" for ds in DATASETS if ds not in present]
             report.notes.append(f"the published splits hold {len(present)} of the 6 datasets; missing: "
                                 + ", ".join(missing))
+        compare_published_counts(manifest, report)
     if not wh.db_path.exists():
         report.problems.append(f"{wh.db_path} is missing")
         report.database_damaged = True
@@ -282,6 +282,37 @@ def verify_warehouse(warehouse_dir: Path) -> CheckReport:
     return report
 
 
+def compare_published_counts(manifest: dict, report: CheckReport) -> None:
+    """Compares a real warehouse's published sample counts with :data:`PUBLISHED_SAMPLES`: each match goes to
+    ``report.checked``, each difference (with its direction) to ``report.benchmark``; a warehouse the counts do
+    not apply to (simulated, another protocol, fewer than six datasets) gets a note saying why it was not
+    compared."""
+    published = ", ".join(f"{s} {n:,}" for s, n in PUBLISHED_SAMPLES.items())
+    source = (manifest.get("provenance") or {}).get("source")
+    present = sorted(d.get("id") for d in manifest.get("datasets", []) if isinstance(d, dict))
+    why_not = None
+    if source != "real":
+        why_not = ("the data are simulated (manifest provenance.source = 'simulator')" if source == "simulator"
+                   else "the manifest records no provenance (published before it was recorded)")
+    elif manifest.get("protocol") != "reference":
+        why_not = f"the split protocol is {manifest.get('protocol')!r}, not 'reference'"
+    elif "datasets" in manifest and present != sorted(DATASETS):
+        why_not = f"the warehouse holds {len(present)} of the 6 datasets"
+    if why_not:
+        report.notes.append(f"sample counts not compared with the published FHWA ones ({published}): {why_not}")
+        return
+    for split, want in PUBLISHED_SAMPLES.items():
+        have = ((manifest.get("splits") or {}).get(split) or {}).get("samples")
+        if not isinstance(have, int):
+            report.benchmark.append(f"{split}: the manifest records no sample count (published: {want:,})")
+        elif have == want:
+            report.checked.append(f"{split}: {have:,} samples, as published for the FHWA files")
+        else:
+            way = "more" if have > want else "fewer"
+            report.benchmark.append(f"{split}: {have:,} samples, {abs(have - want):,} {way} than the published "
+                                    f"{want:,} ({(have - want) / want:+.3%})")
+
+
 def published_damage(wh: Warehouse) -> tuple[list[str], list[str]]:
     """(problems of ngsim.duckdb, problems of the published splits) against the manifest, before a run
     trusts any skip; both empty for a sound warehouse, and for one that has never been published."""
@@ -291,6 +322,21 @@ def published_damage(wh: Warehouse) -> tuple[list[str], list[str]]:
     splits = [why] if manifest is None else verify_splits(wh.current_splits(), manifest)
     database = database_problems(wh.db_path, manifest) if wh.db_path.exists() else []
     return database, splits
+
+
+def datasets_report(db_path: Path) -> StageReport:
+    """The report row naming each dataset present in raw.trajectories of ``db_path`` with its rows."""
+    con = duckdb.connect(str(db_path), read_only=True)
+    try:
+        present = datasets_present(con)
+    finally:
+        con.close()
+    total = sum(d["rows"] for d in present)
+    notes = {f"dataset {d['id']} ({d['location']} {d['period']}) rows": d["rows"] for d in present}
+    missing = [ds for ds in DATASETS if ds not in {d["id"] for d in present}]
+    if missing:
+        notes[f"datasets missing: {', '.join(map(str, missing))}"] = len(missing)
+    return StageReport(DATASETS_STAGE, "raw.trajectories", total, total, {}, notes)
 
 
 def damage_report(database: list[str], splits: list[str]) -> StageReport:
@@ -335,9 +381,15 @@ def check_command(warehouse: Path) -> CheckReport:
         typer.echo(f"note: {line}")
     for line in report.problems:
         typer.echo(f"DAMAGED: {line}", err=True)
+    for line in report.benchmark:
+        typer.echo(f"DIFFERS: {line}", err=True)
     if report.problems:
         typer.echo(f"{len(report.problems)} problem(s) in {report.warehouse}; `ngsim etl --warehouse "
                    f"{report.warehouse}` rebuilds what is damaged from the raw files", err=True)
+        raise typer.Exit(1)
+    if report.benchmark:
+        typer.echo(f"warehouse {report.warehouse} matches its manifest, but its sample counts are not the "
+                   "published benchmark's (check the raw files: all six FHWA files, whole, unedited)", err=True)
         raise typer.Exit(1)
     typer.echo(f"warehouse {report.warehouse} matches its manifest")
     return report

@@ -9,27 +9,56 @@ from pathlib import Path
 
 import pytest
 
+REPO = Path(__file__).resolve().parents[2]
+
 SIM_MINUTES = 0.05
 SIM_SEED = 5
+VEHICLE_STRIDE = 4
 
 
 @pytest.fixture(scope="session")
-def sim_raw(tmp_path_factory) -> Path:
-    """What `ngsim synth` writes (six fhwa-txt files, seed 5, 0.05 min each), once a session."""
+def sim_output(tmp_path_factory) -> Path:
+    """What `ngsim synth` writes (six fhwa-txt files and its sidecar, seed 5, 0.05 min each), once a session."""
     from pipelines.synth import write_dataset
 
-    out = tmp_path_factory.mktemp("reliab-raw") / "raw"
+    out = tmp_path_factory.mktemp("reliab-synth") / "raw"
     write_dataset(out, seed=SIM_SEED, minutes=SIM_MINUTES)
     return out
 
 
 @pytest.fixture(scope="session")
-def built_warehouse(sim_raw, tmp_path_factory) -> Path:
+def sim_raw(sim_output, tmp_path_factory) -> Path:
+    """``sim_output`` with every fourth vehicle kept (a thinner road, a faster ETL) and the sidecar copied:
+    files edited after the simulator wrote them, so their provenance is "real"."""
+    out = tmp_path_factory.mktemp("reliab-raw") / "raw"
+    out.mkdir()
+    for src in sorted(sim_output.iterdir()):
+        if src.suffix == ".txt":
+            lines = src.read_text().splitlines(keepends=True)
+            (out / src.name).write_text("".join(l for l in lines if int(l.split(None, 1)[0]) % VEHICLE_STRIDE == 0))
+        else:
+            shutil.copy(src, out / src.name)
+    return out
+
+
+@pytest.fixture(scope="session")
+def code_root(tmp_path_factory) -> Path:
+    """A snapshot of the code that versions the steps, taken once: this session's step keys come from it, so
+    a tree that others edit meanwhile does not change them between two runs of one test."""
+    root = tmp_path_factory.mktemp("code")
+    for folder in ("pipelines", "schemas", "sql"):
+        shutil.copytree(REPO / folder, root / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    return root
+
+
+@pytest.fixture(scope="session")
+def built_warehouse(sim_raw, tmp_path_factory, code_root) -> Path:
     """A warehouse built by the plain ETL runner from ``sim_raw``; never modified by a test."""
-    from pipelines.etl import run_etl
+    from pipelines.config import EtlConfig
+    from pipelines.etl import run_sequence
 
     wh = tmp_path_factory.mktemp("reliab-wh") / "warehouse"
-    run_etl(sim_raw, wh)
+    run_sequence(sim_raw, wh, EtlConfig(), code_root=code_root)
     return wh
 
 

@@ -10,7 +10,8 @@ import pytest
 import scipy.io
 import typer
 
-from pipelines.etl import run_etl
+from pipelines.config import EtlConfig
+from pipelines.etl import run_sequence
 from pipelines.export_mat import export_mat_command
 from schemas.warehouse import Warehouse
 
@@ -20,9 +21,9 @@ def _digests(folder):
             for p in sorted(folder.rglob("*")) if p.is_file() and p.suffix in (".parquet", ".mat")}
 
 
-def test_same_raw_files_give_byte_identical_parquet_and_mat(sim_raw, built_warehouse, tmp_path):
+def test_same_raw_files_give_byte_identical_parquet_and_mat(sim_raw, built_warehouse, tmp_path, code_root):
     again = tmp_path / "again"
-    run_etl(sim_raw, again)
+    run_sequence(sim_raw, again, EtlConfig(), code_root=code_root)
     first, second = Warehouse(built_warehouse).current_splits(), Warehouse(again).current_splits()
     assert first.name == second.name
     assert _digests(first) == _digests(second) and len(_digests(first)) == 9

@@ -15,7 +15,8 @@ from pipelines.audit import SuspiciousData
 from pipelines.config import EtlConfig
 from pipelines.etl import run_sequence
 from pipelines.integrity import (
-    SIDECAR, VERIFY_STAGE, DatasetsMissing, check_command, provenance, sha256_file, verify_warehouse,
+    SIDECAR, VERIFY_STAGE, DatasetsMissing, check_command, provenance, read_sidecar, file_sha256,
+    verify_warehouse,
 )
 from schemas.raw import DATASETS
 from schemas.warehouse import Warehouse
@@ -43,7 +44,8 @@ DAMAGE = {
     "rows deleted": (_delete_dataset_4, "table raw.trajectories has"),
     "database clobbered": (lambda wh: (wh / "ngsim.duckdb").write_bytes(b"1\n\n\n"), "cannot be opened as a DuckDB"),
     "table altered": (lambda wh: duckdb.connect(str(wh / "ngsim.duckdb")).execute(
-        "update staging.trajectories set local_y = local_y + 1 where vehicle_id = 3").close(), "other contents"),
+        "update staging.trajectories set local_y = local_y + 1 "
+        "where vehicle_id = (select min(vehicle_id) from staging.trajectories)").close(), "other contents"),
     "pointer clobbered": (lambda wh: (wh / "splits" / "CURRENT").write_bytes(b"1\n"), "CURRENT"),
     "manifest clobbered": (lambda wh: (Warehouse(wh).current_splits() / "manifest.json").write_text("{"),
                            "manifest.json is damaged"),
@@ -60,25 +62,28 @@ def test_the_manifest_records_checksums_datasets_and_provenance(built_warehouse,
     files = manifest["checksums"]["files"]
     assert len(files) == 9
     for rel, want in files.items():
-        assert sha256_file(wh.current_splits() / rel) == want["sha256"]
+        assert file_sha256(wh.current_splits() / rel) == want["sha256"]
     assert {"raw.trajectories", "staging.trajectories", "features.neighbour_grid", "splits.vehicles"} <= set(
         manifest["checksums"]["tables"])
     assert [d["id"] for d in manifest["datasets"]] == list(DATASETS)
     prov = manifest["provenance"]
     assert sorted(f["name"] for f in prov["files"]) == sorted(p.name for p in sim_raw.glob("*.txt"))
     for f in prov["files"]:
-        assert f["sha256"] == sha256_file(sim_raw / f["name"]) and f["bytes"] == (sim_raw / f["name"]).stat().st_size
+        assert f["sha256"] == file_sha256(sim_raw / f["name"]) and f["bytes"] == (sim_raw / f["name"]).stat().st_size
     report = verify_warehouse(wh.root)
     assert report.ok, report.problems
 
 
-def test_ngsim_synth_output_is_recorded_as_simulated(built_warehouse, sim_raw):
-    if not (sim_raw / SIDECAR).exists():
-        pytest.skip(f"`ngsim synth` does not write {SIDECAR} in this tree yet (issue 10), so no run can be "
-                    "recorded as simulated")
-    prov = Warehouse(built_warehouse).splits_manifest()["provenance"]
+def test_ngsim_synth_output_is_recorded_as_simulated_and_edited_files_as_real(sim_output, built_warehouse):
+    if not (sim_output / SIDECAR).exists():
+        pytest.skip(f"`ngsim synth` does not write {SIDECAR} in this tree yet (issue 10)")
+    files = [(p.name, file_sha256(p), p.stat().st_size) for p in sorted(sim_output.glob("*.txt"))]
+    prov = provenance(files, read_sidecar(sim_output))
     assert prov["source"] == "simulator", prov
     assert prov["simulator"]["seed"] == 5 and prov["simulator"]["minutes"] == 0.05 and prov["simulator"]["version"]
+    # built_warehouse ingested the simulator's files thinned to every 4th vehicle, beside the same sidecar
+    published = Warehouse(built_warehouse).splits_manifest()["provenance"]
+    assert published["source"] == "real" and published["simulator"] is None
 
 
 def test_provenance_is_simulator_only_when_every_file_matches_the_sidecar():
@@ -95,7 +100,7 @@ def test_provenance_is_simulator_only_when_every_file_matches_the_sidecar():
 @pytest.mark.slow
 @pytest.mark.parametrize("damage", list(DAMAGE))
 def test_check_names_the_damage_and_the_next_run_rebuilds_it(warehouse_copy, built_warehouse, sim_raw, damage,
-                                                              capsys):
+                                                              capsys, code_root):
     clean_parquet = _parquet(built_warehouse)
     clean_tables = Warehouse(built_warehouse).splits_manifest()["checksums"]["tables"]
     check_command(warehouse_copy)  # sound: no exit
@@ -106,7 +111,7 @@ def test_check_names_the_damage_and_the_next_run_rebuilds_it(warehouse_copy, bui
     err = capsys.readouterr().err
     assert "DAMAGED" in err and needle in err, err
 
-    result = run_sequence(sim_raw, warehouse_copy, EtlConfig())
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
     verify = [r for r in result.reports if r.stage == VERIFY_STAGE]
     assert verify and any(needle in note for note in verify[0].notes), result.reports
     assert "warning: damaged" in capsys.readouterr().out
@@ -117,17 +122,17 @@ def test_check_names_the_damage_and_the_next_run_rebuilds_it(warehouse_copy, bui
     assert tables[volatile]["rows"] == clean_tables[volatile]["rows"]
     assert {k: v for k, v in tables.items() if k != volatile} == {
         k: v for k, v in clean_tables.items() if k != volatile}
-    again = run_sequence(sim_raw, warehouse_copy, EtlConfig())  # and now every step is trusted again
+    again = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)  # and now every step is trusted again
     assert len(again.skipped) == len(again.steps)
 
 
 @pytest.mark.slow
-def test_a_run_that_would_drop_datasets_stops_unless_allowed(warehouse_copy, sim_raw, tmp_path):
+def test_a_run_that_would_drop_datasets_stops_unless_allowed(warehouse_copy, sim_raw, tmp_path, code_root):
     before = tree_hashes(warehouse_copy)
     raw = shutil.copytree(sim_raw, tmp_path / "raw")
     (raw / DATASETS[4][2]).unlink()
     with pytest.raises(DatasetsMissing, match=r"would drop dataset\(s\) 4 \(i-80 0400-0415.*--allow-partial"):
-        run_sequence(raw, warehouse_copy, EtlConfig())
+        run_sequence(raw, warehouse_copy, EtlConfig(), code_root=code_root)
     assert tree_hashes(warehouse_copy) == before  # nothing published
 
     only_i80 = tmp_path / "i80"
@@ -136,15 +141,18 @@ def test_a_run_that_would_drop_datasets_stops_unless_allowed(warehouse_copy, sim
         shutil.copy(sim_raw / DATASETS[ds][2], only_i80)
     fresh = tmp_path / "fresh"
     with pytest.raises(DatasetsMissing, match=r"would publish 3 of the 6 datasets; missing: 1 \(us-101"):
-        run_sequence(only_i80, fresh, EtlConfig())
-    run_sequence(only_i80, fresh, EtlConfig(allow_partial=True))
+        run_sequence(only_i80, fresh, EtlConfig(), code_root=code_root)
+    result = run_sequence(only_i80, fresh, EtlConfig(allow_partial=True), code_root=code_root)
+    present = next(r for r in result.reports if r.stage == "datasets present")
+    assert sorted(present.notes) == ["dataset 4 (i-80 0400-0415) rows", "dataset 5 (i-80 0500-0515) rows",
+                                     "dataset 6 (i-80 0515-0530) rows", "datasets missing: 1, 2, 3"]
     manifest = Warehouse(fresh).splits_manifest()
     assert [d["id"] for d in manifest["datasets"]] == [4, 5, 6]
     assert any("3 of the 6 datasets" in n for n in verify_warehouse(fresh).notes)
 
 
 @pytest.mark.slow
-def test_strict_refuses_suspicious_raw_data_that_a_default_run_counts(sim_raw, tmp_path):
+def test_strict_refuses_suspicious_raw_data_that_a_default_run_counts(sim_raw, tmp_path, code_root):
     raw = shutil.copytree(sim_raw, tmp_path / "raw")
     victim = raw / DATASETS[2][2]
     lines = victim.read_text().splitlines(keepends=True)
@@ -153,11 +161,11 @@ def test_strict_refuses_suspicious_raw_data_that_a_default_run_counts(sim_raw, t
     victim.write_text("".join(lines) + "  ".join(fields) + "\n")
     where = f"{victim.name}:10"
     with pytest.raises(SuspiciousData, match=r"--strict.*conflicting rows on one .*" + where):
-        run_sequence(raw, tmp_path / "strict", EtlConfig(strict=True))
+        run_sequence(raw, tmp_path / "strict", EtlConfig(strict=True), code_root=code_root)
     assert not (tmp_path / "strict" / "splits").exists()
-    result = run_sequence(raw, tmp_path / "default", EtlConfig())
+    result = run_sequence(raw, tmp_path / "default", EtlConfig(), code_root=code_root)
     audit = next(r for r in result.reports if r.stage == "audit raw data")
     assert any(k.startswith("conflicting rows") and where in k for k in audit.notes), audit.notes
     assert json.loads((Warehouse(tmp_path / "default").current_splits() / "manifest.json").read_text())["datasets"]
     with pytest.raises(SuspiciousData):  # a strict re-run refuses the recorded findings too, even with no change
-        run_sequence(raw, tmp_path / "default", EtlConfig(strict=True))
+        run_sequence(raw, tmp_path / "default", EtlConfig(strict=True), code_root=code_root)
