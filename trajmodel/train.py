@@ -60,6 +60,7 @@ import csv
 import json
 import math
 import os
+import re
 import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime
@@ -79,6 +80,7 @@ from trajmodel.runs import data_source, new_run_id, run_dir, upsert_run, utc_now
 console = Console(stderr=True)
 
 SCHEDULERS = ("none", "exponential", "plateau")
+RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 METRICS_COLUMNS = ["step", "samples", "epoch", "phase", "loss", "lr", "wall_s"]
 VAL_BATCH = 512
 
@@ -178,6 +180,9 @@ class TrainConfig:
         if not isinstance(self.compile, bool):
             raise ValueError(f"compile (--compile) must be true or false, not {self.compile!r}")
         _check_int("log_every", "--log-every", self.log_every, 1)
+        if self.run_id is not None and not (isinstance(self.run_id, str) and RUN_ID.fullmatch(self.run_id)):
+            raise ValueError(f"run_id (--run-id) must be 1-128 letters, digits, '.', '_' or '-' starting with a letter "
+                             f"or digit (it names a folder under models/), not {self.run_id!r}")
         if self.scheduler == "none" and self.lr_decay != 1.0:
             self.scheduler = "exponential"
 

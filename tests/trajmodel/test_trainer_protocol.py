@@ -114,7 +114,8 @@ def test_bf16_autocast_path_trains(sim_warehouse):
     ("val_every", -5, "--val-every"), ("budget_s", 0.0, "--budget-s"), ("budget_s", float("nan"), "--budget-s"),
     ("lr", -1e-3, "--lr"), ("lr", float("inf"), "--lr"), ("lr_decay", 1.5, "--lr-decay"), ("threads", 0, "--threads"),
     ("scheduler", "cosine", "--scheduler"), ("epochs", 2.5, "--epochs"), ("batch_size", True, "--batch-size"),
-    ("protocol", "xx", "--protocol"), ("amp", "yes", "--amp"),
+    ("protocol", "xx", "--protocol"), ("amp", "yes", "--amp"), ("run_id", "../../outside", "--run-id"),
+    ("run_id", "", "--run-id"),
 ])
 def test_config_rejects_bad_values(field, value, option):
     with pytest.raises(ValueError, match=f"{field} \\({option}\\) must be"):
