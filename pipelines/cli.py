@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Optional
 
@@ -16,6 +17,16 @@ app = typer.Typer(
 
 DEFAULT_WAREHOUSE = Path("warehouse")
 DEFAULT_RAW = Path("warehouse/raw")
+
+
+class SqlFormat(str, Enum):
+    """`ngsim sql --format`: table, csv, json, markdown on stdout; csv, parquet, json with --out."""
+
+    table = "table"
+    csv = "csv"
+    json = "json"
+    markdown = "markdown"
+    parquet = "parquet"
 
 
 @app.command()
@@ -85,12 +96,16 @@ def sql(
     query: Optional[str] = typer.Argument(None, help="A query; without one, an interactive prompt."),
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
     out: Optional[Path] = typer.Option(None, help="Write the query's rows to this file (outside the warehouse)."),
-    format: str = typer.Option("csv", help="Format of --out: csv | parquet | json."),
+    format: Optional[SqlFormat] = typer.Option(
+        None, help="stdout: table (default; plain text when piped) | csv | json | markdown; "
+                   "--out: csv (default) | parquet | json."),
+    max_rows: Optional[int] = typer.Option(
+        None, min=0, help="Print at most this many rows (default: 200 on a terminal, all when piped)."),
 ) -> None:
     """Query the last published warehouse, read-only; never blocks and is never blocked by a running flow."""
     from pipelines.sqlshell import sql_command
 
-    sql_command(query=query, warehouse=warehouse, out=out, fmt=format)
+    sql_command(query=query, warehouse=warehouse, out=out, fmt=format.value if format else None, max_rows=max_rows)
 
 
 @app.command()

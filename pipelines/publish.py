@@ -19,6 +19,7 @@ import duckdb
 import polars as pl
 import pyarrow.parquet as pq
 
+from pipelines.comments import write_comments
 from pipelines.config import EtlConfig
 from pipelines.integrity import manifest_fields
 from pipelines.report import StageReport
@@ -204,6 +205,7 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
         finally:
             writer.shutdown(wait=True)
         con.execute(f"create or replace view splits.tracks as {sql_text(PUBLISH_SQL[0])}")
+        write_comments(con)  # COMMENT ON every table, view and column, from the schemas (catalog only, no row)
     warehouse.publish_splits(staged, version)
     written = sum(f.rows for f in samples.values())
     return [StageReport("publish splits", f"splits/{version}", written, written, {}, notes, timer.seconds)]

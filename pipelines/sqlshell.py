@@ -43,6 +43,10 @@ LOCK_WAIT_S = 3.0
 QUERY_TYPES = frozenset({duckdb.StatementType.SELECT})
 """The statements a session runs; EXPLAIN is allowed when what it explains is one of these."""
 OUT_FORMATS = ("csv", "parquet", "json")
+STDOUT_FORMATS = ("table", "csv", "json", "markdown")
+"""What `ngsim sql` prints: ``table`` is box-drawn on a terminal and plain aligned text when piped."""
+TERMINAL_MAX_ROWS = 200
+"""The default row cap when stdout is a terminal; piped output is not capped unless --max-rows says so."""
 _EXPLAIN = re.compile(r"^\s*explain(\s+analy[sz]e)?\s", re.IGNORECASE)
 
 
@@ -223,9 +227,15 @@ class Inspector:
         truncated = max_rows is not None and len(rows) > max_rows
         return QueryResult(columns, rows[:max_rows] if truncated else rows, truncated, notes)
 
-    def query_frame(self, sql: str) -> tuple[pl.DataFrame, list[str]]:
-        """All rows of the last query of ``sql`` as a Polars frame, and the session's notes."""
-        return self._run(sql, lambda rel: pl.DataFrame() if rel is None else rel.pl())
+    def query_frame(self, sql: str, limit: int | None = None) -> tuple[pl.DataFrame, list[str]]:
+        """All rows (or the first ``limit``) of the last query of ``sql`` as a Polars frame, and the notes."""
+
+        def fetch(rel):
+            if rel is None:
+                return pl.DataFrame()
+            return rel.pl() if limit is None else rel.limit(limit).pl()
+
+        return self._run(sql, fetch)
 
     def tables(self) -> list[str]:
         """Schema-qualified names of every table the session shows."""
@@ -258,6 +268,69 @@ def _print_result(console, res: QueryResult, elapsed: float) -> None:
     console.print(table)
     more = " (more rows not shown; add a LIMIT or an aggregate)" if res.truncated else ""
     console.print(f"{len(res.rows)} rows{more} ({elapsed:.2f} s)", highlight=False)
+
+
+def _cell(value: object) -> str:
+    return "NULL" if value is None else str(value)
+
+
+def plain_table(res: QueryResult) -> str:
+    """The rows as aligned plain text (a header, a dashed rule, one line per row): no box, no colour, no footer."""
+    cells = [[_cell(v).replace("\n", "\\n") for v in row] for row in res.rows]
+    widths = [max([len(c)] + [len(r[i]) for r in cells]) for i, c in enumerate(res.columns)]
+    lines = [res.columns, ["-" * w for w in widths], *cells]
+    return "".join("  ".join(c.ljust(w) for c, w in zip(line, widths)).rstrip() + "\n" for line in lines)
+
+
+def markdown_table(res: QueryResult) -> str:
+    """The rows as a GitHub-flavoured Markdown table; numeric columns right-aligned, NULL as an empty cell."""
+
+    def esc(value: object) -> str:
+        return "" if value is None else str(value).replace("|", "\\|").replace("\n", "<br>")
+
+    numeric = [all(isinstance(r[i], (int, float)) and not isinstance(r[i], bool) for r in res.rows
+                   if r[i] is not None) and bool(res.rows) for i in range(len(res.columns))]
+    lines = ["| " + " | ".join(esc(c) for c in res.columns) + " |",
+             "|" + "|".join("---:" if n else "---" for n in numeric) + "|"]
+    lines += ["| " + " | ".join(esc(v) for v in row) + " |" for row in res.rows]
+    return "\n".join(lines) + "\n"
+
+
+def render(insp: Inspector, sql: str, fmt: str, max_rows: int | None) -> tuple[str, bool, list[str]]:
+    """(the text `ngsim sql` prints for ``fmt`` other than the terminal table, whether rows were cut at
+    ``max_rows``, the session's notes)."""
+    if fmt in ("csv", "json"):
+        frame, notes = insp.query_frame(sql, None if max_rows is None else max_rows + 1)
+        truncated = max_rows is not None and frame.height > max_rows
+        if truncated:
+            frame = frame.head(max_rows)
+        if fmt == "csv":
+            return (frame.write_csv() if frame.width else ""), truncated, notes
+        return frame.write_json() + "\n", truncated, notes
+    res = insp.query(sql, max_rows=max_rows)
+    if not res.columns:
+        return "", False, res.notes
+    return (markdown_table(res) if fmt == "markdown" else plain_table(res)), res.truncated, res.notes
+
+
+def _print_plain(errors, insp: Inspector, sql: str, fmt: str, max_rows: int | None) -> bool:
+    """Prints the result of ``sql`` to stdout as ``fmt``, nothing else (notes and a cut go to stderr)."""
+    try:
+        text, truncated, notes = render(insp, sql, fmt, max_rows)
+    except (duckdb.Error, SqlRefused, pl.exceptions.PolarsError) as exc:
+        _error(errors, exc)
+        return False
+    for note in notes:
+        errors.print(f"note: {note}", highlight=False, soft_wrap=True)
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:  # `ngsim sql ... | head`: the reader has what it wants
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return True
+    if truncated:
+        errors.print(f"note: only the first {max_rows} rows are shown (--max-rows {max_rows})", highlight=False)
+    return True
 
 
 def _error(console, exc: BaseException) -> None:
@@ -323,18 +396,33 @@ def interactive(insp: Inspector, console, max_rows: int) -> None:
             buffer.clear()
 
 
-def sql_command(query: str | None, warehouse: Path, max_rows: int = 200, out: Path | None = None,
-                fmt: str = "csv") -> None:
-    """`ngsim sql [QUERY] [--out FILE --format csv|parquet|json]`: one statement (or those piped in), or an
-    interactive prompt when none is given and stdin is a terminal."""
+def stdout_is_terminal() -> bool:
+    return sys.stdout.isatty()
+
+
+def sql_command(query: str | None, warehouse: Path, max_rows: int | None = None, out: Path | None = None,
+                fmt: str | None = None) -> None:
+    """`ngsim sql [QUERY] [--format table|csv|json|markdown] [--max-rows N] [--out FILE --format
+    csv|parquet|json]`: one statement (or those piped in), or an interactive prompt when none is given and stdin
+    is a terminal. On a terminal, ``table`` is box-drawn with a footer and rows are capped at
+    :data:`TERMINAL_MAX_ROWS`; piped, stdout gets only the rows (plain text for ``table``), uncapped unless
+    ``max_rows`` is given. ``fmt`` defaults to ``table`` on stdout and ``csv`` with ``out``."""
     import typer
     from rich.console import Console
 
     console = Console()
     errors = Console(stderr=True)
+    terminal = stdout_is_terminal()
+    if max_rows is None and terminal:
+        max_rows = TERMINAL_MAX_ROWS
     try:
+        if max_rows is not None and max_rows < 0:
+            raise SqlRefused(f"--max-rows {max_rows}: expected 0 or more rows")
+        if out is None and fmt is not None and fmt not in STDOUT_FORMATS:
+            raise SqlRefused(f"--format {fmt!r} without --out: expected one of {', '.join(STDOUT_FORMATS)} "
+                             "(parquet is written only to a file: add --out FILE)")
         insp = Inspector(warehouse)
-        target = check_out_path(out, insp.wh.root, fmt) if out is not None else None
+        target = check_out_path(out, insp.wh.root, fmt or "csv") if out is not None else None
     except (WarehouseError, SqlRefused) as exc:
         _error(errors, exc)
         raise typer.Exit(1)
@@ -347,9 +435,12 @@ def sql_command(query: str | None, warehouse: Path, max_rows: int = 200, out: Pa
                     raise typer.Exit(1)
                 return
         if query is None:
-            interactive(insp, console, max_rows)
+            interactive(insp, console, TERMINAL_MAX_ROWS if max_rows is None else max_rows)
         elif target is not None:
-            if not _save_one(errors, insp, query, target, fmt):
+            if not _save_one(errors, insp, query, target, fmt or "csv"):
                 raise typer.Exit(1)
-        elif not _run_one(console, insp, query, max_rows):
+        elif (fmt or "table") == "table" and terminal:
+            if not _run_one(console, insp, query, max_rows):
+                raise typer.Exit(1)
+        elif not _print_plain(errors, insp, query, fmt or "table", max_rows):
             raise typer.Exit(1)

@@ -103,4 +103,4 @@ def test_statements_piped_into_ngsim_sql(clean_warehouse, tmp_path):
                          "from raw.ingest_log;\n", capture_output=True, text=True, timeout=120,
                          env=ops_env(None, tmp_path / "home"))
     assert res.returncode == 0, res.stderr
-    assert "files" in res.stdout and " 6 " in res.stdout and "1 rows" in res.stdout
+    assert res.stdout.split() == ["files", "-----", "6"]  # piped: plain rows, no box, no footer
