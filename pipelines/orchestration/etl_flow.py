@@ -115,8 +115,8 @@ class PrefectRunner(Runner):
         self.previous: list[State | PrefectFuture] = []
 
     def _call(self, t: Any, *args: Any, name: str | None = None) -> Any:
-        if name is not None:
-            t = t.with_options(name=name, task_run_name=name)
+        name = name or t.name  # the task run carries the step's name, not an auto-numbered one
+        t = t.with_options(name=name, task_run_name=name)
         state = t(*args, wait_for=self.previous, return_state=True)
         self.previous = [state]
         return state.result()
