@@ -109,11 +109,16 @@ def sql(
 
 
 @app.command()
-def check(warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder.")) -> None:
-    """Verify a warehouse against its manifest's checksums and name what is damaged (exit 1 if anything is)."""
+def check(
+    warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
+    require_published: bool = typer.Option(
+        False, help="Also exit 1 unless the sample counts are the published 5,922,867 / 859,769 / 1,505,756."),
+) -> None:
+    """Verify a warehouse against its manifest's checksums and name what is damaged (exit 1 if anything is); on
+    real data, compare the sample counts with the published ones (FHWA files) and say which way each differs."""
     from pipelines.integrity import check_command
 
-    check_command(warehouse)
+    check_command(warehouse, require_published=require_published)
 
 
 @app.command()

@@ -41,8 +41,9 @@ PROVENANCE_TABLE = "meta.provenance"
 UNCHECKED_SCHEMAS = ("meta",)
 VERIFY_STAGE = "verify published warehouse"
 PUBLISHED_SAMPLES = {"train": 5_922_867, "val": 859_769, "test": 1_505_756}
-"""Sample counts of the CS-LSTM preprocessing of the six FHWA US-101/I-80 files (MIAT paper §IV-A; see
-/work/shared/spec/reference-preprocessing.md 2.7): a real warehouse of the reference protocol must match them."""
+"""Sample counts of the CS-LSTM preprocessing of the six FHWA US-101/I-80 files, as reported by the MIAT paper
+(Raskoti et al. 2025, §IV-A; the STA-LSTM test attention dump has the same 1,505,756 rows): a real warehouse of
+the reference protocol built from those files must match them."""
 DATASETS_STAGE = "datasets present"
 
 
@@ -370,8 +371,10 @@ def check_datasets(db_path: Path, wh: Warehouse, allow_partial: bool) -> None:
                           "--allow-partial to publish the datasets present (the manifest records which)")
 
 
-def check_command(warehouse: Path) -> CheckReport:
-    """`ngsim check --warehouse DIR`: prints what was verified and every problem; exit 1 when there is one."""
+def check_command(warehouse: Path, require_published: bool = False) -> CheckReport:
+    """`ngsim check --warehouse DIR [--require-published]`: prints what was verified, every problem, and how a
+    real warehouse's sample counts differ from the published ones; exit 1 when there is a problem (and, with
+    ``require_published``, when the counts differ or could not be compared)."""
     import typer
 
     report = verify_warehouse(warehouse)
@@ -390,6 +393,14 @@ def check_command(warehouse: Path) -> CheckReport:
     if report.benchmark:
         typer.echo(f"warehouse {report.warehouse} matches its manifest, but its sample counts are not the "
                    "published benchmark's (check the raw files: all six FHWA files, whole, unedited)", err=True)
+        if require_published:
+            raise typer.Exit(1)
+        return report
+    compared = any(line.endswith("as published for the FHWA files") for line in report.checked)
+    if require_published and not compared:
+        typer.echo(f"--require-published: the sample counts of {report.warehouse} were not compared with the "
+                   "published ones (see the note above)", err=True)
         raise typer.Exit(1)
-    typer.echo(f"warehouse {report.warehouse} matches its manifest")
+    typer.echo(f"warehouse {report.warehouse} matches its manifest"
+               + (" and the published sample counts" if compared else ""))
     return report
