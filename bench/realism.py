@@ -53,29 +53,32 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=3.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", type=Path, default=None, help="keep the raw files and warehouse here")
-    ap.add_argument("--no-cv", action="store_true", help="skip the ETL and the constant-velocity RMSE")
+    ap.add_argument("--no-cv", action="store_true", help="skip the constant-velocity RMSE")
+    ap.add_argument("--reuse", action="store_true",
+                    help="with --keep: reuse the warehouse a previous run left there (no simulation, no ETL)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
     with tempfile.TemporaryDirectory() as tmp:
         root = args.keep or Path(tmp)
         raw, wh = root / "raw", root / "warehouse"
-        t0 = time.perf_counter()
-        run_dataset(raw, seed=args.seed, minutes=args.minutes, fmt="fhwa-txt")
-        print(f"simulated {args.minutes:g} min per file (seed {args.seed}) in {time.perf_counter() - t0:.0f} s; "
-              f"load average {os.getloadavg()[0]:.2f}", flush=True)
-        ngsim = Path(sys.executable).with_name("ngsim")
-        t1 = time.perf_counter()
-        subprocess.run([str(ngsim), "etl", "--raw", str(raw), "--warehouse", str(wh)], check=True,
-                       stdout=subprocess.DEVNULL)
-        print(f"ETL in {time.perf_counter() - t1:.0f} s", flush=True)
+        if not (args.reuse and args.keep and (wh / "ngsim.duckdb").exists()):
+            t0 = time.perf_counter()
+            run_dataset(raw, seed=args.seed, minutes=args.minutes, fmt="fhwa-txt")
+            print(f"simulated {args.minutes:g} min per file (seed {args.seed}) in {time.perf_counter() - t0:.0f} s; "
+                  f"load average {os.getloadavg()[0]:.2f}", flush=True)
+            ngsim = Path(sys.executable).with_name("ngsim")
+            t1 = time.perf_counter()
+            subprocess.run([str(ngsim), "etl", "--raw", str(raw), "--warehouse", str(wh)], check=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            print(f"ETL in {time.perf_counter() - t1:.0f} s", flush=True)
         con = duckdb.connect(str(wh / "ngsim.duckdb"), read_only=True)
         results = []
         for site, s in SITES.items():
             for p in s.periods:
-                df = con.execute("select * exclude (dataset_id, location, period, source_file, line_number) "
-                                 "from raw.trajectories where dataset_id = ? order by vehicle_id, frame_id",
-                                 [p.dataset_id]).pl()
+                df = con.sql("select * exclude (dataset_id, location, period, source_file, line_number) "
+                             f"from raw.trajectories where dataset_id = {int(p.dataset_id)} "
+                             "order by vehicle_id, frame_id").pl()
                 results += period_results(df, site, p.index)
         con.close()
         cv = None if args.no_cv else cv_rmse(wh)

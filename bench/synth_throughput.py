@@ -4,7 +4,8 @@
     uv run python bench/synth_throughput.py --minutes 1 --format datagov-csv --workers 1
 
 Prints one line per file and a total: rows, seconds (simulation + writing), rows/s, and the peak resident set
-size of this process and of its worker processes (ru_maxrss; the workers' figure is the largest single worker).
+size of this process and of its worker processes (ru_maxrss; the workers' figure is the largest single worker),
+and the load average, since on a shared machine the figure depends on what else runs.
 """
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ def main() -> None:
     print(f"total: {rows:,} rows in {wall:.1f} s wall ({cpu:.1f} s CPU) = {rows / wall:,.0f} rows/s; "
           f"{size / 1e6:,.0f} MB written ({args.format}, {args.minutes:g} min per file, {os.cpu_count()} cores)")
     print(f"peak RSS: main process {self_rss:,.0f} MiB, largest worker {child_rss:,.0f} MiB")
+    load = os.getloadavg()
+    print(f"load average (1/5/15 min) at the end: {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} "
+          f"on {os.cpu_count()} cores (other work on the machine slows the figure down)")
 
 
 if __name__ == "__main__":
