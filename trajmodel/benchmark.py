@@ -59,7 +59,7 @@ ORDER = ["cv", "naive-lstm", "sa-lstm", "cs-lstm", "cs-lstm-m", "sta-lstm", "hyb
 BASELINE = "sta-lstm"
 GROUPS = ["all", "keep lane", "left", "right", "braking"]
 DEFAULT_SEEDS = 3
-DEFAULT_BUDGET_MIN = 12.0
+DEFAULT_BUDGET_MIN = 10.0
 RECIPES = {
     "quick": {"lr": 1e-2, "scheduler": "plateau", "plateau_factor": 0.5, "plateau_patience": 1, "patience": 4,
               "epochs": 200, "max_samples": 5_000, "max_val_samples": 4_000, "batch_size": 128},

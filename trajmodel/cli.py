@@ -237,7 +237,7 @@ def _print_table(title: str, head: list[str], rows: list[list[str]]) -> None:
     console.print(t)
 
 
-DEFAULT_BUDGET_MIN = 12.0  # trajmodel.benchmark.DEFAULT_BUDGET_MIN (not imported here: the CLI starts fast)
+DEFAULT_BUDGET_MIN = 10.0  # trajmodel.benchmark.DEFAULT_BUDGET_MIN (not imported here: the CLI starts fast)
 BUDGET_HELP = ("Minutes of training in total, split equally over the learned models' runs (models x seeds); "
                "0: no limit (early stopping or the recipe's maximum epochs end each run).")
 
