@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from enum import Enum
+from importlib.metadata import version as package_version
 from pathlib import Path
 from typing import Optional
 
@@ -12,7 +13,7 @@ import typer
 app = typer.Typer(
     help="NGSIM warehouse: simulate NGSIM-format traffic, run the ngsim-etl flow, export, inspect, serve.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
 )
 
 DEFAULT_WAREHOUSE = Path("warehouse")
@@ -29,18 +30,45 @@ class SqlFormat(str, Enum):
     parquet = "parquet"
 
 
+class SynthFormat(str, Enum):
+    """`ngsim synth --format`: pipelines.synth.writers.FORMATS."""
+
+    fhwa_txt = "fhwa-txt"
+    fhwa_csv = "fhwa-csv"
+    datagov_csv = "datagov-csv"
+
+
+class DownloadSource(str, Enum):
+    """`ngsim download --source`: the keys of pipelines.download.SOURCES."""
+
+    fhwa = "fhwa"
+    datagov = "datagov"
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"ngsim {package_version('ngsim-warehouse')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                      help="Print the installed version and exit.")) -> None:
+    """NGSIM warehouse: simulate NGSIM-format traffic, run the ngsim-etl flow, export, inspect, serve."""
+
+
 @app.command()
 def synth(
     out: Path = typer.Option(DEFAULT_RAW, help="Folder to write the six NGSIM files into."),
     seed: int = typer.Option(0, help="Random seed; the output is identical for a seed."),
     minutes: float = typer.Option(15.0, help="Minutes of traffic per file (NGSIM files are 15)."),
-    format: str = typer.Option("fhwa-txt", help="fhwa-txt | fhwa-csv | datagov-csv"),
+    format: SynthFormat = typer.Option(SynthFormat.fhwa_txt, help="Layout of the files written."),
     noise_ft: float = typer.Option(0.15, help="Std of the position noise added to Local_X/Y, ft (0 = none)."),
 ) -> None:
     """Simulate US-101 and I-80 traffic and write it as NGSIM files (10 Hz, feet)."""
     from pipelines.synth.cli import synth_command
 
-    synth_command(out=out, seed=seed, minutes=minutes, fmt=format, noise_ft=noise_ft)
+    synth_command(out=out, seed=seed, minutes=minutes, fmt=format.value, noise_ft=noise_ft)
 
 
 @app.command()
@@ -136,8 +164,8 @@ def serve(
 @app.command()
 def download(
     raw: Path = typer.Option(..., help="Raw folder to fill (created if missing); then `ngsim etl --raw` it."),
-    source: str = typer.Option("fhwa", help="fhwa: the six FHWA .txt files (from the two location zips); "
-                                            "datagov: one combined-layout CSV per freeway from the CSV API."),
+    source: DownloadSource = typer.Option(DownloadSource.fhwa, help="fhwa: the six FHWA .txt files (from the two "
+                                          "location zips); datagov: one combined-layout CSV per freeway from the CSV API."),
     mirror: Optional[str] = typer.Option(None, help="Fetch the same file names from this http(s) folder instead."),
     progress: bool = typer.Option(True, help="Show the progress bars."),
 ) -> None:
@@ -145,7 +173,7 @@ def download(
     from pipelines.download import DownloadError, download_command
 
     try:
-        report = download_command(raw=raw, source=source, mirror=mirror, progress=progress)
+        report = download_command(raw=raw, source=source.value, mirror=mirror, progress=progress)
     except DownloadError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)

@@ -6,6 +6,8 @@ import json
 import os
 import subprocess
 import sys
+from enum import Enum
+from importlib.metadata import version as package_version
 from pathlib import Path
 from typing import Optional
 
@@ -13,10 +15,30 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from trajmodel.options import (Amp, Device, Model, Protocol, Recipe, SampleSet, Scheduler, Split,
+                               read_config_file, train_defaults)
+
 app = typer.Typer(help="Trajectory predictors on the NGSIM warehouse: train, evaluate, compare, attention.",
-                  no_args_is_help=True, add_completion=False)
+                  no_args_is_help=True, add_completion=True)
 console = Console(width=None if sys.stdout.isatty() else 160)
 DEFAULT_WAREHOUSE = Path("warehouse")
+
+
+def _value(choice):
+    """The plain value of an option's enum member (what the library functions take)."""
+    return choice.value if isinstance(choice, Enum) else choice
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"trajmodel {package_version('ngsim-warehouse')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                      help="Print the installed version and exit.")) -> None:
+    """Trajectory predictors on the NGSIM warehouse: train, evaluate, compare, attention."""
 
 
 def _fail(err: Exception) -> None:
@@ -43,17 +65,33 @@ def models() -> None:
     console.print(t)
 
 
+TRAIN_DEFAULTS = train_defaults()  # TrainConfig's own defaults, read from its source: shown in --help, never passed
+
+
+def _default(name: str) -> str:
+    value = TRAIN_DEFAULTS.get(name)
+    return f" Default: {'none' if value is None else value}."
+
+
+def _given(ctx: typer.Context, name: str) -> bool:
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name not in ("DEFAULT", "DEFAULT_MAP")
+
+
 @app.command()
 def train(
+    ctx: typer.Context,
+    config: Optional[Path] = typer.Option(None, help="TOML file of settings (keys = these option names); options "
+                                                     "given here override it. The resolved config is saved in the run."),
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
-    model: str = typer.Option(..., help="Model name (see `trajmodel models`)."),
-    protocol: str = typer.Option("sta", help="sta: 5 steps of 0.2 s (1 s); cs: 25 steps (5 s)."),
+    model: Optional[Model] = typer.Option(None, help="Model (see `trajmodel models`); required, here or in --config."),
+    protocol: Optional[Protocol] = typer.Option(None, help="sta: 5 steps of 0.2 s (1 s); cs: 25 steps (5 s)." + _default("protocol")),
     epochs: Optional[int] = typer.Option(None, help="Epochs (default: the model's reference number)."),
-    batch_size: int = typer.Option(128, help="Samples per batch (reference 128)."),
-    lr: float = typer.Option(1e-3, help="Adam learning rate (reference 1e-3)."),
-    lr_decay: float = typer.Option(1.0, help="Learning rate multiplied by this each epoch (1 = constant, reference)."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda"),
-    seed: int = typer.Option(0, help="Seed; on CPU a run is deterministic for a seed."),
+    batch_size: Optional[int] = typer.Option(None, help="Samples per batch (reference 128)." + _default("batch_size")),
+    lr: Optional[float] = typer.Option(None, help="Adam learning rate (reference 1e-3)." + _default("lr")),
+    lr_decay: Optional[float] = typer.Option(None, help="Learning rate multiplied by this each epoch (1 = constant, reference)." + _default("lr_decay")),
+    device: Optional[Device] = typer.Option(None, help="Where to train." + _default("device")),
+    seed: Optional[int] = typer.Option(None, help="Seed; on CPU a run is deterministic for a seed." + _default("seed")),
     max_samples: Optional[int] = typer.Option(None, help="Cap on training samples per epoch (quick runs)."),
     max_val_samples: Optional[int] = typer.Option(None, help="Cap on validation samples (default: --max-samples)."),
     option: list[str] = typer.Option([], "--option", "-o", help="Model option key=value (JSON value), e.g. -o grid='\"conv\"'."),
@@ -61,17 +99,18 @@ def train(
     resume: bool = typer.Option(False, help="Continue run --run-id after its last checkpoint."),
     nproc: int = typer.Option(1, help="Data-parallel processes (spawns torchrun; gloo on CPU, nccl on CUDA)."),
     progress: bool = typer.Option(True, help="Show the progress bar."),
-    patience: int = typer.Option(5, help="Validations without a new best validation loss before stopping."),
-    val_every: int = typer.Option(0, help="Training samples between validations (0: once per epoch)."),
+    patience: Optional[int] = typer.Option(None, help="Validations without a new best validation loss before stopping." + _default("patience")),
+    val_every: Optional[int] = typer.Option(None, help="Training samples between validations (0: once per epoch)." + _default("val_every")),
     budget_s: Optional[float] = typer.Option(None, help="Wall seconds for the training loop (default: no limit)."),
-    scheduler: str = typer.Option("none", help="none | exponential (uses --lr-decay) | plateau (ReduceLROnPlateau)."),
+    scheduler: Optional[Scheduler] = typer.Option(None, help="exponential uses --lr-decay; plateau: ReduceLROnPlateau." + _default("scheduler")),
     threads: Optional[int] = typer.Option(None, help="CPU threads (default: TRAJMODEL_THREADS or the free cores: usable cores less the load average)."),
-    amp: str = typer.Option("auto", help="bf16 autocast: auto (CUDA only) | on | off."),
-    compile_model: bool = typer.Option(False, "--compile/--no-compile", help="torch.compile the loss (CUDA)."),
-    log_every: int = typer.Option(10, help="Optimiser steps per train row of metrics.csv."),
+    amp: Optional[Amp] = typer.Option(None, help="bf16 autocast: auto (CUDA only) | on | off." + _default("amp")),
+    compile_model: Optional[bool] = typer.Option(None, "--compile/--no-compile", help="torch.compile the loss (CUDA)." + _default("compile")),
+    log_every: Optional[int] = typer.Option(None, help="Optimiser steps per train row of metrics.csv." + _default("log_every")),
 ) -> None:
     """Train a model on the train split: validation each epoch (or --val-every samples), early stopping after
-    --patience validations without improvement, best.pt beside last.pt, metrics.csv and TensorBoard in the run."""
+    --patience validations without improvement, best.pt beside last.pt, metrics.csv and TensorBoard in the run.
+    Settings: TrainConfig's defaults, then the --config file, then the options given here."""
     from trajmodel.runs import new_run_id
     from trajmodel.train import TrainConfig, train as run_train
 
@@ -82,14 +121,25 @@ def train(
             opts[k] = json.loads(v)
         except json.JSONDecodeError:
             opts[k] = v
+    given = {"warehouse": str(warehouse), "model": model, "protocol": protocol, "epochs": epochs,
+             "batch_size": batch_size, "lr": lr, "lr_decay": lr_decay, "device": device, "seed": seed,
+             "max_samples": max_samples, "max_val_samples": max_val_samples, "run_id": run_id,
+             "patience": patience, "val_every": val_every, "budget_s": budget_s, "scheduler": scheduler,
+             "threads": threads, "amp": amp, "compile": compile_model, "log_every": log_every}
+    param = {"compile": "compile_model"}
     try:
+        settings = read_config_file(config) if config is not None else {}
+        settings.setdefault("warehouse", str(warehouse))
+        for key, value in given.items():
+            if _given(ctx, param.get(key, key)):
+                settings[key] = _value(value)
+        if option:
+            settings["model_options"] = {**settings.get("model_options", {}), **opts}
+        if "model" not in settings:
+            raise ValueError("--model is required (on the command line or as `model` in the --config file)")
         if nproc < 1:
             raise ValueError(f"--nproc must be an integer >= 1, not {nproc}")
-        cfg = TrainConfig(warehouse=str(warehouse), model=model, protocol=protocol, epochs=epochs, batch_size=batch_size,
-                          lr=lr, lr_decay=lr_decay, device=device, seed=seed, max_samples=max_samples,
-                          max_val_samples=max_val_samples, model_options=opts, run_id=run_id, patience=patience,
-                          val_every=val_every, budget_s=budget_s, scheduler=scheduler, threads=threads, amp=amp,
-                          compile=compile_model, log_every=log_every)
+        cfg = TrainConfig(**settings)
     except ValueError as err:
         _fail(err)
     if nproc > 1:
@@ -126,15 +176,15 @@ def _print_result(res: dict) -> None:
 def evaluate(
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
     run: str = typer.Option(..., help="Run id (see `trajmodel runs`)."),
-    split: str = typer.Option("test", help="train | val | test"),
+    split: Split = typer.Option(Split.test, help="Split to score."),
     max_samples: Optional[int] = typer.Option(None, help="Score an evenly spaced subset of this many samples."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda"),
+    device: Device = typer.Option(Device.auto, help="Where to run the model."),
 ) -> None:
     """RMSE per step (m), NLL where probabilistic, counts; CSV/Markdown/PNG in reports/, rows in eval.results."""
     from trajmodel.evaluate import evaluate_run
 
     try:
-        res = evaluate_run(warehouse, run, split, max_samples=max_samples, device=device)
+        res = evaluate_run(warehouse, run, split.value, max_samples=max_samples, device=device.value)
     except _handled() as err:
         _fail(err)
     _print_result(res)
@@ -157,17 +207,17 @@ def _print_compare(rows: list[dict], protocol: str) -> None:
 @app.command()
 def compare(
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
-    protocol: str = typer.Option("sta", help="sta: 0.2 ... 1.0 s columns; cs: 1 ... 5 s columns."),
-    split: str = typer.Option("test", help="Split the runs were evaluated on."),
+    protocol: Protocol = typer.Option(Protocol.sta, help="sta: 0.2 ... 1.0 s columns; cs: 1 ... 5 s columns."),
+    split: Split = typer.Option(Split.test, help="Split the runs were evaluated on."),
 ) -> None:
     """Every evaluated run beside the published numbers; CSV/Markdown/PNG in reports/."""
     from trajmodel.compare import compare as run_compare
 
     try:
-        rows, files = run_compare(warehouse, protocol, split)
+        rows, files = run_compare(warehouse, protocol.value, split.value)
     except _handled() as err:
         _fail(err)
-    _print_compare(rows, protocol)
+    _print_compare(rows, protocol.value)
     console.print(f"written: {files['csv']}, {files['md']}, {files['png']}")
 
 
@@ -175,15 +225,15 @@ def compare(
 def attention(
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
     run: str = typer.Option(..., help="Run id of a model with attention (sta-lstm, hybrid, sa-lstm)."),
-    split: str = typer.Option("test", help="train | val | test"),
+    split: Split = typer.Option(Split.test, help="Split to export."),
     max_samples: Optional[int] = typer.Option(20000, help="Samples to export (evenly spaced)."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda"),
+    device: Device = typer.Option(Device.auto, help="Where to run the model."),
 ) -> None:
     """Export attention weights and draw the temporal (last 6 steps) and 3x13 spatial figures."""
     from trajmodel.attention import NoAttention, export
 
     try:
-        res = export(warehouse, run, split, max_samples, device)
+        res = export(warehouse, run, split.value, max_samples, device.value)
     except (NoAttention, *_handled()) as err:
         _fail(err)
     console.print(f"{res['samples']} samples; written: " + ", ".join(res["files"].values()))
@@ -192,13 +242,13 @@ def attention(
 @app.command()
 def report(
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda (for the gallery's predictions and attention)"),
+    device: Device = typer.Option(Device.auto, help="Where to run the models for the gallery's predictions and attention."),
 ) -> None:
     """One self-contained HTML page of the results (no network, images inline): WAREHOUSE/reports/index.html."""
     from trajmodel.report import build_report
 
     try:
-        path = build_report(warehouse, device)
+        path = build_report(warehouse, device.value)
     except _handled() as err:
         _fail(err)
     console.print(f"written: {path}")
@@ -224,8 +274,9 @@ def _bench_config(warehouse, models, seeds, seed, protocol, budget, recipe, samp
     from trajmodel.benchmark import ORDER, BenchmarkConfig
 
     return BenchmarkConfig(warehouse=str(warehouse), models=[m for m in models.split(",") if m] or list(ORDER),
-                           seeds=seeds, seed=seed, protocol=protocol, budget_min=budget or None, recipe=recipe,
-                           sample_set=sample_set, test_every=test_every, n_boot=n_boot, device=device)
+                           seeds=seeds, seed=seed, protocol=_value(protocol), budget_min=budget or None,
+                           recipe=_value(recipe), sample_set=_value(sample_set), test_every=test_every, n_boot=n_boot,
+                           device=_value(device))
 
 
 def _print_table(title: str, head: list[str], rows: list[list[str]]) -> None:
@@ -248,14 +299,14 @@ def benchmark(
     models: str = typer.Option("", help="Comma-separated models (default: cv and every learned model)."),
     seeds: int = typer.Option(3, help="Training runs (seeds) per model."),
     seed: int = typer.Option(0, help="First seed; runs use seed, seed + 1, ..."),
-    protocol: str = typer.Option("sta", help="sta: 5 steps to 1 s (STA-LSTM protocol); cs: 25 steps to 5 s (CS-LSTM)."),
+    protocol: Protocol = typer.Option(Protocol.sta, help="sta: 5 steps to 1 s (STA-LSTM protocol); cs: 25 steps to 5 s (CS-LSTM)."),
     budget: float = typer.Option(DEFAULT_BUDGET_MIN, help=BUDGET_HELP),
-    recipe: str = typer.Option("quick", help="quick (lr 1e-2, plateau decay, 5k-sample epochs) | reference (spec 6)."),
-    sample_set: str = typer.Option("all", help="all: the whole test split; sta-eval: without the batches of 128 that "
-                                              "have no neighbour (the STA-LSTM evaluation's set)."),
+    recipe: Recipe = typer.Option(Recipe.quick, help="quick (lr 1e-2, plateau decay, 5k-sample epochs) | reference (spec 6)."),
+    sample_set: SampleSet = typer.Option(SampleSet.all, help="all: the whole test split; sta-eval: without the batches of 128 that "
+                                                            "have no neighbour (the STA-LSTM evaluation's set)."),
     test_every: int = typer.Option(1, help="Score every N-th sample of the set (1: all)."),
     n_boot: int = typer.Option(1000, help="Bootstrap replicates."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda"),
+    device: Device = typer.Option(Device.auto, help="Where to train and score."),
     progress: bool = typer.Option(True, help="Show progress bars."),
 ) -> None:
     """Every model x seeds, trained until validation stops improving or the budget ends, scored on the test
@@ -280,13 +331,13 @@ def ablate(
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
     seeds: int = typer.Option(1, help="Training runs (seeds) per variant and for sta-lstm."),
     seed: int = typer.Option(0, help="First seed."),
-    protocol: str = typer.Option("sta", help="sta | cs"),
+    protocol: Protocol = typer.Option(Protocol.sta, help="Prediction protocol (as for benchmark)."),
     budget: float = typer.Option(10.0, help="Minutes of training in total, split equally over all runs; 0: no limit."),
-    recipe: str = typer.Option("quick", help="quick | reference (as for benchmark)."),
-    sample_set: str = typer.Option("all", help="all | sta-eval (test set of the final comparison)."),
+    recipe: Recipe = typer.Option(Recipe.quick, help="Training recipe (as for benchmark)."),
+    sample_set: SampleSet = typer.Option(SampleSet.all, help="Test set of the final comparison (as for benchmark)."),
     test_every: int = typer.Option(1, help="Score every N-th test sample (1: all)."),
     n_boot: int = typer.Option(1000, help="Bootstrap replicates."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda"),
+    device: Device = typer.Option(Device.auto, help="Where to train and score."),
     progress: bool = typer.Option(True, help="Show progress bars."),
 ) -> None:
     """Hybrid ablation (pool, grid, positional encoding, dropout, layers), selected on validation loss only,
@@ -314,7 +365,7 @@ def train_all(
     eval_samples: Optional[int] = typer.Option(None, help="Test samples scored per model (default: the quick recipe)."),
     models: str = typer.Option("", help="Comma-separated subset (default: hybrid, sta-lstm and every baseline)."),
     lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: the quick recipe's 1e-2)."),
-    device: str = typer.Option("auto", help="auto | cpu | cuda"),
+    device: Device = typer.Option(Device.auto, help="Where to train and score."),
     seed: int = typer.Option(0, help="Seed."),
     progress: bool = typer.Option(True, help="Show progress bars."),
 ) -> None:
@@ -324,7 +375,7 @@ def train_all(
 
     try:
         results = run_all(warehouse, epochs=epochs, max_samples=max_samples, eval_samples=eval_samples,
-                          models=[m for m in models.split(",") if m] or None, lr=lr, device=device, seed=seed,
+                          models=[m for m in models.split(",") if m] or None, lr=lr, device=device.value, seed=seed,
                           progress=progress, log=console.print)
         rows, files = run_compare(warehouse, "sta", "test")
     except _handled() as err:

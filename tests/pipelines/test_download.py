@@ -276,9 +276,11 @@ def test_cli_mirror_downloads_and_prints_errors_without_traceback(tmp_path):
                                   "--mirror", srv.url, "--no-progress"])
         assert res.exit_code == 1 and "expected the published 327,638,049 bytes" in res.output
         assert "Traceback" not in res.output
-    for bad in (["--source", "kaggle"], ["--mirror", "ftp://example"]):
-        res = runner.invoke(app, ["download", "--raw", str(tmp_path / "r2"), "--no-progress", *bad])
-        assert res.exit_code == 1 and res.output.startswith("error: --") and "Traceback" not in res.output
+    res = runner.invoke(app, ["download", "--raw", str(tmp_path / "r2"), "--no-progress", "--mirror", "ftp://example"])
+    assert res.exit_code == 1 and res.output.startswith("error: --") and "Traceback" not in res.output
+    res = runner.invoke(app, ["download", "--raw", str(tmp_path / "r2"), "--no-progress", "--source", "kaggle"])
+    assert res.exit_code == 2 and "'kaggle' is not one of" in res.output and "'datagov'" in res.output
+    assert "Traceback" not in res.output and not (tmp_path / "r2").exists()
     (tmp_path / "afile").write_text("x")
     res = runner.invoke(app, ["download", "--raw", str(tmp_path / "afile"), "--mirror", "http://127.0.0.1:9"])
     assert res.exit_code == 1 and "exists and is not a folder" in res.output

@@ -90,7 +90,7 @@ def test_cli_errors(tmp_path, sim_warehouse):
     res = runner.invoke(app, ["train", "--warehouse", str(tmp_path / "none"), "--model", "sta-lstm"])
     assert res.exit_code == 1 and "does not exist" in res.output
     res = runner.invoke(app, ["train", "--warehouse", str(sim_warehouse), "--model", "lstm9000"])
-    assert res.exit_code == 1 and "unknown model 'lstm9000'" in res.output
+    assert res.exit_code == 2 and "'lstm9000' is not one of" in res.output and "'sta-lstm'" in res.output
     (tmp_path / "empty").mkdir()
     res = runner.invoke(app, ["evaluate", "--warehouse", str(tmp_path / "empty"), "--run", "x"])
     assert res.exit_code == 1 and "not in" in res.output
