@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from trajmodel.options import (Amp, Device, Model, Protocol, Recipe, SampleSet, Scheduler, Split,
-                               read_config_file, train_defaults)
+                               module_constant, read_config_file, train_defaults)
 
 app = typer.Typer(help="Trajectory predictors on the NGSIM warehouse: train, evaluate, compare, attention.",
                   no_args_is_help=True, add_completion=True)
@@ -288,7 +288,8 @@ def _print_table(title: str, head: list[str], rows: list[list[str]]) -> None:
     console.print(t)
 
 
-DEFAULT_BUDGET_MIN = 10.0  # trajmodel.benchmark.DEFAULT_BUDGET_MIN (not imported here: the CLI starts fast)
+DEFAULT_BUDGET_MIN = module_constant("benchmark.py", "DEFAULT_BUDGET_MIN")  # read, not imported: the CLI starts fast
+DEFAULT_SEEDS = module_constant("benchmark.py", "DEFAULT_SEEDS")
 BUDGET_HELP = ("Minutes of training in total, split equally over the learned models' runs (models x seeds); "
                "0: no limit (early stopping or the recipe's maximum epochs end each run).")
 
@@ -297,7 +298,7 @@ BUDGET_HELP = ("Minutes of training in total, split equally over the learned mod
 def benchmark(
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
     models: str = typer.Option("", help="Comma-separated models (default: cv and every learned model)."),
-    seeds: int = typer.Option(3, help="Training runs (seeds) per model."),
+    seeds: int = typer.Option(DEFAULT_SEEDS, help="Training runs (seeds) per model."),
     seed: int = typer.Option(0, help="First seed; runs use seed, seed + 1, ..."),
     protocol: Protocol = typer.Option(Protocol.sta, help="sta: 5 steps to 1 s (STA-LSTM protocol); cs: 25 steps to 5 s (CS-LSTM)."),
     budget: float = typer.Option(DEFAULT_BUDGET_MIN, help=BUDGET_HELP),

@@ -100,6 +100,18 @@ def _train_config_fields() -> dict[str, tuple[str, object]]:
     return out
 
 
+def module_constant(module_file: str, name: str) -> object:
+    """The literal value of the module-level constant ``name`` of ``trajmodel/<module_file>``, read from its
+    source (so the CLI shows e.g. trajmodel.benchmark.DEFAULT_BUDGET_MIN without importing torch)."""
+    tree = ast.parse(TRAIN_SOURCE.with_name(module_file).read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == name for t in node.targets):
+            return ast.literal_eval(node.value)
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and node.target.id == name:
+            return ast.literal_eval(node.value)
+    raise LookupError(f"trajmodel/{module_file} defines no constant {name}")
+
+
 def train_defaults() -> dict[str, object]:
     """``{field: default}`` of every TrainConfig field with a literal default (read from trajmodel/train.py)."""
     return {k: d for k, (_, d) in _train_config_fields().items() if d is not ... and d is not UNKNOWN}

@@ -76,3 +76,12 @@ def test_train_with_a_config_file_and_overrides(sim_warehouse, tmp_path):
     assert saved["seed"] == 3 and saved["lr"] == 0.005 and saved["device"] == "cpu"
     assert saved["model_options"] == {}
     assert saved["patience"] == TrainConfig.patience and saved["clip"] == TrainConfig.clip  # TrainConfig's defaults
+
+
+def test_the_benchmark_defaults_shown_by_the_cli_are_the_modules_own():
+    from trajmodel import benchmark, cli
+
+    assert cli.DEFAULT_BUDGET_MIN == benchmark.DEFAULT_BUDGET_MIN == benchmark.BenchmarkConfig.budget_min
+    assert cli.DEFAULT_SEEDS == benchmark.DEFAULT_SEEDS == benchmark.BenchmarkConfig.seeds
+    with pytest.raises(LookupError, match="defines no constant NOPE"):
+        cli.module_constant("benchmark.py", "NOPE")
