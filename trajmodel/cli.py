@@ -91,7 +91,7 @@ def train(
     lr: Optional[float] = typer.Option(None, help="Adam learning rate (reference 1e-3)." + _default("lr")),
     lr_decay: Optional[float] = typer.Option(None, help="Learning rate multiplied by this each epoch (1 = constant, reference)." + _default("lr_decay")),
     device: Optional[Device] = typer.Option(None, help="Where to train." + _default("device")),
-    seed: Optional[int] = typer.Option(None, help="Seed; on CPU a run is deterministic for a seed." + _default("seed")),
+    seed: Optional[int] = typer.Option(None, help="Seed; on CPU a run is reproducible for a seed and the same thread count (--threads)." + _default("seed")),
     max_samples: Optional[int] = typer.Option(None, help="Cap on training samples per epoch (quick runs)."),
     max_val_samples: Optional[int] = typer.Option(None, help="Cap on validation samples (default: --max-samples)."),
     option: list[str] = typer.Option([], "--option", "-o", help="Model option key=value (JSON value), e.g. -o grid='\"conv\"'."),
