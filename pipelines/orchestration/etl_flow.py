@@ -126,6 +126,8 @@ class PrefectRunner(Runner):
                     f, work_dir, config, wait_for=self.previous) for f in files]
 
     def _load(self, db_path: Path, parsed: list[PrefectFuture], files: list[str]) -> list[StageReport]:
+        for future in parsed:  # a failed parse raises its own error (file, line, column); else the load task
+            future.result()    # would only end "not run, upstream failed" and the flow in an UnfinishedRun traceback
         return self._call(load_raw_files, db_path, parsed, files)  # the futures are its inputs: edges to them
 
     def ingest(self, raw_dir: Path, db_path: Path, config: EtlConfig, key: str) -> StepResult:
