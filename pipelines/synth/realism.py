@@ -274,10 +274,10 @@ def period_results(df: pl.DataFrame, site: str, period: int) -> list[Result]:
         add("standstill spacing, median", "§4.3", "≈5.6 m (CI 4.3-6.6)", 4.3, 6.6, sp, "m")
     acc = acceleration_stats(df)
     if site == "us-101":
-        add("share of |v_Acc| > 3 m/s²", "§4.3", "8.99 %", 0.065, 0.115, acc["acc_over_3"])
+        add("share of abs(v_Acc) > 3 m/s²", "§4.3", "8.99 %", 0.065, 0.115, acc["acc_over_3"])
     else:
         add("jerk std", "§4.3", "33.4 m/s³", 25.0, 42.0, acc["jerk_std"], "m/s³")
-        add("share of |jerk| > 15 m/s³", "§4.3", "22.8 %", 0.17, 0.29, acc["jerk_over_15"])
+        add("share of abs(jerk) > 15 m/s³", "§4.3", "22.8 %", 0.17, 0.29, acc["jerk_over_15"])
         add("1-s windows with > 1 jerk sign change", "§4.3", "75 %", 0.6, 0.9, acc["sign_windows"])
     add("rows overlapping their leader (no facts value)", "§4.4", "'occasional'", 1e-4, 0.05, overlap_share(df))
     return res
