@@ -16,7 +16,9 @@ ValueError naming the field and its CLI option):
   automatically when ``lr_decay`` != 1), "plateau" (torch ReduceLROnPlateau on the validation loss: lr times
   ``plateau_factor`` after ``plateau_patience`` validations without improvement).
 - ``threads``: CPU threads of torch (None: ``TRAJMODEL_THREADS`` if set, else the free cores, see
-  :func:`cpu_threads`); printed at the start of every run.
+  :func:`cpu_threads`); printed at the start of every run and recorded as ``threads_used`` in config.json and
+  the run row's config, and in its ``device`` ("cpu, 2 CPU thread(s)"). On CPU a seed reproduces a run exactly
+  for the same thread count (and torch build); another thread count can change the last bits of the sums.
 - ``amp``: bf16 autocast of forward and loss ("auto": on CUDA only; "on"/"off"). ``compile``: torch.compile the
   loss module (CUDA; off by default: the neighbour count changes every batch, so it compiles with dynamic shapes).
 - ``log_every``: optimiser steps per train row of metrics.csv (the row's loss is the mean over those steps).
@@ -352,6 +354,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, stop
     cfg.validate()
     rank, world, local_rank = _dist()
     device = pick_device(cfg.device, cfg.threads, world)
+    threads = torch.get_num_threads()  # recorded: on CPU a seed reproduces a run for the same thread count
     if world > 1:
         if not dist.is_initialized():
             dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
@@ -387,15 +390,16 @@ def train(cfg: TrainConfig, *, resume: bool = False, progress: bool = True, stop
     run_row = {
         "run_id": cfg.run_id, "model": cfg.model, "protocol": cfg.protocol, "data_version": data_version,
         "data_source": data_source(manifest), "status": "running", "epochs": cfg.epochs, "epochs_done": 0,
-        "n_params": n_params, "config": json.dumps(asdict(cfg)), "created_utc": utc_now(), "device": str(device),
+        "n_params": n_params, "config": json.dumps({**asdict(cfg), "threads_used": threads}), "created_utc": utc_now(),
+        "device": f"{device}, {threads} CPU thread(s)",
     }
     if ckpt is not None:
         run_row["created_utc"] = datetime.fromisoformat(ckpt["created_utc"])
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps({**asdict(cfg), "data_version": data_version}, indent=2))
+        (out / "config.json").write_text(json.dumps({**asdict(cfg), "threads_used": threads, "data_version": data_version}, indent=2))
         upsert_run(wh_dir, run_row)
-        console.print(f"{cfg.model} run {cfg.run_id}: {device}, {torch.get_num_threads()} CPU thread(s), "
+        console.print(f"{cfg.model} run {cfg.run_id}: {device}, {threads} CPU thread(s), "
                       f"{n_params:,} parameters, up to {cfg.epochs} epoch(s)")
     try:
         state = _fit(cfg, model, train_data, val_data, device, out, run_row, ckpt, data_version,

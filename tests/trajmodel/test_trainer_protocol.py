@@ -64,7 +64,8 @@ def test_budget_stops_after_one_step_and_validates(sim_warehouse):
     last = load_checkpoint(run_dir(sim_warehouse, rid) / "last.pt")
     assert last["state"]["stop_reason"] == "budget" and last["step"] == 1
     assert [(r["step"], r["phase"]) for r in _metrics(sim_warehouse, rid)] == [("1", "train"), ("1", "val")]
-    assert get_run(sim_warehouse, rid)["status"] == "finished"
+    run = get_run(sim_warehouse, rid)
+    assert run["status"] == "finished" and run["device"] == "cpu, 1 CPU thread(s)" and run["config"]["threads_used"] == 1
     assert load_checkpoint(run_dir(sim_warehouse, rid) / "best.pt")["step"] == 1
 
 
