@@ -63,7 +63,7 @@ def synth(
     seed: int = typer.Option(0, help="Random seed; the output is identical for a seed."),
     minutes: float = typer.Option(15.0, help="Minutes of traffic per file (NGSIM files are 15)."),
     format: SynthFormat = typer.Option(SynthFormat.fhwa_txt, help="Layout of the files written."),
-    noise_ft: float = typer.Option(0.15, help="Std of the position noise added to Local_X/Y, ft (0 = none)."),
+    noise_ft: Optional[float] = typer.Option(None, help="Amplitude (ft) of NGSIM's measurement-error model: correlated position errors, derived v_Vel/v_Acc, Lane_ID flicker; 0 = exact columns (default: the fitted pipelines.synth.frame.DEFAULT_NOISE_FT)."),
 ) -> None:
     """Simulate US-101 and I-80 traffic and write it as NGSIM files (10 Hz, feet)."""
     from pipelines.synth.cli import synth_command

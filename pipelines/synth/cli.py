@@ -237,13 +237,16 @@ def _compact(lanes: str) -> str:
     return f"{ids[0]}-{ids[-1]}" if ids and ids == list(range(ids[0], ids[-1] + 1)) and len(ids) > 2 else lanes
 
 
-def synth_command(out: Path, seed: int, minutes: float, fmt: str, noise_ft: float) -> None:
-    """`ngsim synth`: write the dataset with a progress bar and print a summary table."""
+def synth_command(out: Path, seed: int, minutes: float, fmt: str, noise_ft: float | None) -> None:
+    """`ngsim synth`: write the dataset with a progress bar and print a summary table (``noise_ft`` None: the
+    fitted DEFAULT_NOISE_FT)."""
     from rich.console import Console
     from rich.table import Table
 
     import typer
 
+    if noise_ft is None:
+        noise_ft = DEFAULT_NOISE_FT
     for ok, name, msg in ((fmt in FORMATS, "--format", f"must be one of {', '.join(FORMATS)}"),
                           (minutes > 0, "--minutes", "must be positive"), (noise_ft >= 0, "--noise-ft", "must be >= 0")):
         if not ok:
