@@ -99,3 +99,11 @@ def test_cs_lstm_m_nll_phase_and_modes(batch):
     assert len(preds) == 6 and torch.allclose(w.sum(1), torch.ones(batch.size), atol=1e-5)
     s, c = model.nll_per_step(batch)
     assert s.shape == (5,) and torch.equal(c, batch.op_mask[..., 0].sum(1))
+
+
+def test_an_option_a_model_does_not_take_is_named_not_a_type_error():
+    with pytest.raises(UnknownModel, match=r"model 'sta-lstm' has no option 'hidden'; its options: mask_empty"):
+        build_model("sta-lstm", hidden=16)
+    with pytest.raises(UnknownModel, match=r"model 'cv' has no option 'pool'; its options: none"):
+        build_model("cv", pool="attn")
+    assert build_model("hybrid", pool="mean", layers=1) is not None  # the options it documents still build

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 from trajmodel.models.baselines import CSLSTM, SALSTM, ConstantVelocity, CSLSTMManeuver, NaiveLSTM, PhysicsNotebook
 from trajmodel.models.common import Output, TrajectoryModel
 from trajmodel.models.hybrid import HybridSTALSTM
@@ -23,9 +25,20 @@ class UnknownModel(ValueError):
     pass
 
 
+def model_options(name: str) -> list[str]:
+    """The keyword options a model's constructor takes (besides out_length)."""
+    params = inspect.signature(MODELS[name][0].__init__).parameters
+    return [p for p, v in params.items()
+            if p not in ("self", "out_length") and v.kind in (v.POSITIONAL_OR_KEYWORD, v.KEYWORD_ONLY)]
+
+
 def build_model(name: str, out_length: int = 5, **options) -> TrajectoryModel:
     if name not in MODELS:
         raise UnknownModel(f"unknown model {name!r}; choose one of: {', '.join(MODELS)}")
+    unknown = sorted(set(options) - set(model_options(name)))
+    if unknown:
+        known = ", ".join(model_options(name)) or "none"
+        raise UnknownModel(f"model {name!r} has no option {', '.join(map(repr, unknown))}; its options: {known}")
     return MODELS[name][0](out_length=out_length, **options)
 
 
@@ -33,4 +46,4 @@ def count_parameters(model) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
-__all__ = ["MODELS", "Output", "TrajectoryModel", "UnknownModel", "build_model", "count_parameters"]
+__all__ = ["MODELS", "Output", "TrajectoryModel", "UnknownModel", "build_model", "count_parameters", "model_options"]
