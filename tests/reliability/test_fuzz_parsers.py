@@ -86,8 +86,10 @@ def _edit_fields(data: bytes, layout: str, op: str, field: int, line: int | None
 
 
 mutations = st.one_of(
-    st.tuples(st.just("truncate"), st.floats(0.0, 1.0)),
-    st.tuples(st.just("flip"), st.lists(st.tuples(st.floats(0.0, 1.0), st.sampled_from(list(FLIP_BYTES))),
+    # no subnormals: trajmodel's training flushes denormals process-wide (torch.set_flush_denormal), and then
+    # Hypothesis cannot draw them (FloatingPointError) when this runs after a training test in one session
+    st.tuples(st.just("truncate"), st.floats(0.0, 1.0, allow_subnormal=False)),
+    st.tuples(st.just("flip"), st.lists(st.tuples(st.floats(0.0, 1.0, allow_subnormal=False), st.sampled_from(list(FLIP_BYTES))),
                                          min_size=1, max_size=3)),
     st.tuples(st.sampled_from(["drop", "duplicate"]), st.integers(0, 30), st.one_of(st.none(), st.integers(0, 40))),
 )
