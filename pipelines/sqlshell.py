@@ -194,6 +194,9 @@ class Inspector:
                 con.execute(f"create schema if not exists memory.{_quote_name(schema)}")
                 con.execute(f"create or replace view memory.{_quote_name(schema)}.{_quote_name(table)} as "
                             f"select * from {source}")
+            # no temp folder: DuckDB would add it (default <cwd>/.tmp) to the allowed directories by itself, so a
+            # query could read, and a spilling one write, files there; a query too large for memory fails instead
+            con.execute("set temp_directory = ''")
             con.execute("set allowed_directories = $dirs", {"dirs": [str(self.wh.splits_root) + os.sep]})
             con.execute("set enable_external_access = false")
             con.execute("set lock_configuration = true")

@@ -109,6 +109,17 @@ def test_every_attack_is_refused_and_the_published_files_stay_byte_identical(war
     assert sorted(p.name for p in outside.iterdir()) == outside_before
 
 
+def test_duckdbs_temp_folder_is_not_reachable(warehouse_copy, tmp_path, monkeypatch):
+    """DuckDB allows its temp folder (<cwd>/.tmp by default) beside allowed_directories on its own."""
+    (tmp_path / ".tmp").mkdir()
+    (tmp_path / ".tmp" / "s.txt").write_text("secret\n")
+    monkeypatch.chdir(tmp_path)
+    with Inspector(warehouse_copy) as insp:
+        for path in (".tmp/s.txt", str(tmp_path / ".tmp" / "s.txt")):
+            with pytest.raises(duckdb.Error, match="disabled by configuration|disabled through configuration"):
+                insp.query(f"select content from read_text('{path}')")
+
+
 def test_queries_the_eval_tables_and_the_published_parquet_stay_readable(warehouse_copy):
     from trajmodel.runs import upsert_run
     from schemas.warehouse import Warehouse
