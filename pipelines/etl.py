@@ -78,7 +78,9 @@ def step_key(*parts: Any) -> str:
 
 def step_code(root: Path = REPO_ROOT) -> dict[str, list[Path]]:
     """The files that version each step, in run order: its module's import closure and its SQL files."""
-    code = {INGEST: code_files("pipelines.ingest", root=root)}
+    # the ingest step records the audit and the datasets-present reports beside the parse (a skip replays them)
+    code = {INGEST: sorted({*code_files("pipelines.ingest", root=root), *code_files("pipelines.audit", root=root),
+                            *code_files("pipelines.integrity", root=root)})}
     for stage in STAGES:
         code[stage.name] = code_files(stage.module, stage.sql, root)
     code[PUBLISH] = code_files("pipelines.publish", PUBLISH_SQL, root)

@@ -80,6 +80,7 @@ def test_every_code_file_of_a_step_reruns_it_and_every_later_one(tmp_path):
     rel = {name: {str(p.relative_to(root)) for p in files} for name, files in code.items()}
     # the files the issue named as missing from hand-kept lists are derived now
     assert {"pipelines/ingest.py", "pipelines/layouts.py", "schemas/raw.py"} <= rel[INGEST]
+    assert {"pipelines/audit.py", "pipelines/integrity.py"} <= rel[INGEST]  # their reports are recorded with it
     for stage in STAGES:
         assert stage.module.replace(".", "/") + ".py" in rel[stage.name]
         assert {f"sql/{s}.sql" for s in stage.sql} <= rel[stage.name]
