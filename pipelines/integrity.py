@@ -32,7 +32,7 @@ from pipelines.ingest import file_sha256
 from pipelines.layouts import IngestError
 from pipelines.report import StageReport
 from schemas.raw import DATASETS
-from schemas.warehouse import Warehouse, WarehouseError
+from schemas.warehouse import SPLITS, Warehouse, WarehouseError
 
 SIDECAR = ".ngsim-synth.json"
 """Written by `ngsim synth` into the raw folder: generator, version, seed, minutes, format, noise, files."""
@@ -173,8 +173,10 @@ def verify_splits(folder: Path, manifest: dict | None = None) -> list[str]:
         except (OSError, ValueError) as exc:
             return [f"{folder / 'manifest.json'} is unreadable ({exc})"]
     expected = (manifest.get("checksums") or {}).get("files") if isinstance(manifest, dict) else None
-    if not isinstance(expected, dict):
-        return []
+    if not isinstance(expected, dict):  # an older manifest: the files' presence only
+        return [f"{folder / split / name} is missing" for split in SPLITS
+                for name in ("samples.parquet", "tracks.parquet", "vehicles.parquet")
+                if not (folder / split / name).is_file()]
     problems = []
     for rel, want in sorted(expected.items()):
         path = folder / rel

@@ -16,10 +16,10 @@ from pipelines.config import EtlConfig
 from pipelines.etl import run_sequence
 from pipelines.integrity import (
     SIDECAR, VERIFY_STAGE, DatasetsMissing, check_command, provenance, read_sidecar, file_sha256,
-    verify_warehouse,
+    verify_splits, verify_warehouse,
 )
 from schemas.raw import DATASETS
-from schemas.warehouse import Warehouse
+from schemas.warehouse import SPLITS, Warehouse
 from tests.reliability.conftest import tree_hashes
 
 
@@ -169,3 +169,16 @@ def test_strict_refuses_suspicious_raw_data_that_a_default_run_counts(sim_raw, t
     assert json.loads((Warehouse(tmp_path / "default").current_splits() / "manifest.json").read_text())["datasets"]
     with pytest.raises(SuspiciousData):  # a strict re-run refuses the recorded findings too, even with no change
         run_sequence(raw, tmp_path / "default", EtlConfig(strict=True), code_root=code_root)
+
+
+def test_a_manifest_without_checksums_still_has_its_files_checked_for_presence(tmp_path):
+    """Manifests written before checksums existed record none: verify_splits then checks presence only."""
+    folder = tmp_path / "v1"
+    for split in SPLITS:
+        (folder / split).mkdir(parents=True)
+        for name in ("samples.parquet", "tracks.parquet", "vehicles.parquet"):
+            (folder / split / name).write_bytes(b"PAR1")
+    (folder / "manifest.json").write_text('{"data_version": "v1", "splits": {}}')
+    assert verify_splits(folder) == []
+    (folder / "test" / "samples.parquet").unlink()
+    assert verify_splits(folder) == [f"{folder / 'test' / 'samples.parquet'} is missing"]
