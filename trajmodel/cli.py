@@ -143,7 +143,7 @@ def train(
     except ValueError as err:
         _fail(err)
     if nproc > 1:
-        rid = run_id or new_run_id(model)
+        rid = run_id or new_run_id(cfg.model)
         args = [a for a in sys.argv[1:] if not a.startswith("--nproc")]
         if "--nproc" in sys.argv:
             i = sys.argv.index("--nproc")
@@ -159,7 +159,7 @@ def train(
     except _handled() as err:
         _fail(err)
     if int(os.environ.get("RANK", 0)) == 0:
-        console.print(f"run [bold]{rid}[/bold] done: {Path(warehouse) / 'models' / rid}")
+        console.print(f"run [bold]{rid}[/bold] done: {Path(cfg.warehouse) / 'models' / rid}")
 
 
 def _print_result(res: dict) -> None:
