@@ -54,3 +54,23 @@ def test_sql_on_a_missing_warehouse_and_a_bad_query(clean_warehouse, tmp_path):
     assert res.returncode == 1 and "does not exist" in res.stderr and "Traceback" not in res.stderr
     res = _run(["sql", "select nope from raw.trajectories", "--warehouse", str(clean_warehouse)], env)
     assert res.returncode == 1 and "nope" in res.stdout + res.stderr and "Traceback" not in res.stderr
+
+
+@pytest.mark.slow
+def test_a_bad_value_in_a_raw_file_is_named_through_the_flow(raw_dir, prefect_server, tmp_path):
+    """The Prefect flow path (parse tasks in pool workers, then the load task): before e54c2ba the load task
+    waited on the failed parse future and `ngsim etl` ended in an UnfinishedRun traceback."""
+    raw = shutil.copytree(raw_dir, tmp_path / "raw")
+    path = sorted(raw.glob("*.txt"))[0]
+    lines = path.read_text().splitlines(keepends=True)
+    fields = lines[6].split()
+    fields[5] = "1e300"  # Local_Y of data line 7
+    lines[6] = " ".join(fields) + "\n"
+    path.write_text("".join(lines))
+    res = _run(["etl", "--raw", str(raw), "--warehouse", str(tmp_path / "wh")],
+               ops_env(prefect_server, tmp_path / "h"), timeout=600)
+    err = res.stderr.replace("\n", " ")
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert path.name in err and "line 7" in err and "Local_Y" in err, err
+    assert "Traceback" not in res.stderr
+    assert not (tmp_path / "wh" / "splits").exists()
