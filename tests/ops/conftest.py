@@ -45,16 +45,6 @@ def raw_dir(request, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def code_root(tmp_path_factory) -> Path:
-    """A snapshot of the code that versions the steps (pipelines/, schemas/, sql/), taken once: the step keys
-    of this session's runs are derived from it, so a tree that others edit meanwhile does not change them."""
-    root = tmp_path_factory.mktemp("code")
-    for folder in ("pipelines", "schemas", "sql"):
-        shutil.copytree(REPO / folder, root / folder, ignore=shutil.ignore_patterns("__pycache__"))
-    return root
-
-
-@pytest.fixture(scope="session")
 def clean_warehouse(raw_dir, tmp_path_factory, code_root) -> Path:
     """A warehouse built by the plain runner from ``raw_dir``: the reference every other build must equal."""
     wh = tmp_path_factory.mktemp("clean") / "warehouse"

@@ -42,16 +42,6 @@ def sim_raw(sim_output, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def code_root(tmp_path_factory) -> Path:
-    """A snapshot of the code that versions the steps, taken once: this session's step keys come from it, so
-    a tree that others edit meanwhile does not change them between two runs of one test."""
-    root = tmp_path_factory.mktemp("code")
-    for folder in ("pipelines", "schemas", "sql"):
-        shutil.copytree(REPO / folder, root / folder, ignore=shutil.ignore_patterns("__pycache__"))
-    return root
-
-
-@pytest.fixture(scope="session")
 def built_warehouse(sim_raw, tmp_path_factory, code_root) -> Path:
     """A warehouse built by the plain ETL runner from ``sim_raw``; never modified by a test."""
     from pipelines.config import EtlConfig
