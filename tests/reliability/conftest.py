@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
 
 SIM_MINUTES = 0.05
 SIM_SEED = 5
