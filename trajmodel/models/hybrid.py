@@ -30,6 +30,11 @@ the best validation MSE only). Measured 2026-12-16 on the demo warehouse (data_v
 validation MSE (ft^2) base 38.3, pos_enc 51.4, pool mean 59.1, pool attn 71.4, dropout 0.1 87.5, grid flatten
 113.2, layers 2 146.9, grid conv 164.0. Runs that short rank how fast a variant starts to learn more than what it
 can learn; ``trajmodel ablate --budget 0 --recipe reference`` (a GPU) is the full check.
+Speed, same maths: with pool "last" only the step-t query of the last Transformer layer is computed (keys and
+values from all 16 steps), which is exactly the step-t row of the full layer at about 1/16 of its query,
+attention-output and feed-forward cost; the shared LSTMEnc (and the shared TransEnc) run once over the target and
+neighbour sequences together. tests/trajmodel/test_hybrid_fast.py checks outputs, weights and gradients against
+the plain computation for every option.
 Attention returned: ``temporal`` (B, 16) the target's step-t query over its 16 steps (mean over heads) or the
 pooling weights when ``pool="attn"``; ``nbr_temporal`` (Nn, 16) the same for neighbours; ``spatial`` (B, 40) in
 STA-LSTM's slot order (j = cell * 3 + lane, 39 = target) when ``grid="attn"``.
@@ -57,7 +62,12 @@ def sinusoid(length: int, d: int) -> torch.Tensor:
 
 class TransformerLayer(nn.Module):
     """One post-norm Transformer encoder layer (self-attention, ReLU feed-forward) that also returns its
-    attention weights (N, L, L), averaged over heads."""
+    attention weights, averaged over heads.
+
+    ``last_only``: only the output at the last step (the current step t) is computed, (N, 1, d), with that
+    query's weights (N, 1, L). Keys and values still come from all L steps, so this is exactly the last row of
+    the full layer (every position of a post-norm layer is computed from its own query and all keys), at about
+    1/L of the query, attention-output and feed-forward cost. ``need_weights=False`` returns None as weights."""
 
     def __init__(self, d: int = ENC, heads: int = 8, ff: int = 512, dropout: float = 0.0) -> None:
         super().__init__()
@@ -66,14 +76,15 @@ class TransformerLayer(nn.Module):
         self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        a, w = self.attn(x, x, x, need_weights=True, average_attn_weights=True)
-        if w is None and x.shape[0] == 0:
-            # torch's fast path (eval mode without grad) returns no weights for an empty batch (N = 0, e.g. a
-            # batch of neighbour-free samples); the weights of no sequence are an empty (0, L, L) tensor
-            w = x.new_zeros(x.shape[0], x.shape[1], x.shape[1])
-        x = self.norm1(x + self.drop(a))
-        return self.norm2(x + self.drop(self.ff(x))), w
+    def forward(self, x: torch.Tensor, last_only: bool = False, need_weights: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        q = x[:, -1:] if last_only else x
+        a, w = self.attn(q, x, x, need_weights=need_weights, average_attn_weights=True)
+        if w is None and need_weights:
+            # torch's fast path (eval mode without grad, q is x) returns no weights for an empty batch (N = 0, e.g. a
+            # batch of neighbour-free samples); the weights of no sequence are an empty (0, Lq, L) tensor
+            w = x.new_zeros(x.shape[0], q.shape[1], x.shape[1])
+        q = self.norm1(q + self.drop(a))
+        return self.norm2(q + self.drop(self.ff(q))), w
 
 
 class TransformerEncoder(nn.Module):
@@ -81,10 +92,14 @@ class TransformerEncoder(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(TransformerLayer(dropout=dropout) for _ in range(layers))
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        for layer in self.layers:
-            x, w = layer(x)
-        return x, w  # weights of the last layer
+    def forward(self, x: torch.Tensor, last_only: bool = False, need_weights: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(N, L, d) -> the last layer's outputs and weights: (N, L, d) and (N, L, L), or with ``last_only``
+        (N, 1, d) and (N, 1, L) (earlier layers compute every step: the last layer attends over all of them)."""
+        w = None
+        for i, layer in enumerate(self.layers):
+            last = i == len(self.layers) - 1
+            x, w = layer(x, last_only=last_only and last, need_weights=need_weights and last)
+        return x, w
 
 
 class HybridSTALSTM(TrajectoryModel):
@@ -117,26 +132,32 @@ class HybridSTALSTM(TrajectoryModel):
             soc_size = 39 * ENC
         self.decoder = Decoder(ENC + soc_size, out_length, 2)
 
-    def _summarise(self, z: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N, 16, 64) Transformer outputs -> (N, 64) and the temporal weights (N, 16)."""
-        if self.pool == "attn":
-            return attention_pool(self.pool_att, z)
+    def _temporal(self, trans: TransformerEncoder, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """LSTM states (16, N, 64) -> TransEnc -> one 64-vector per sequence (N, 64) and its temporal weights
+        (N, 16). pool "last" computes only the Transformer's step-t output (its last layer, see TransformerLayer)."""
+        x = h.transpose(0, 1)  # (N, 16, 64)
+        if self.pos is not None:
+            x = x + self.pos
+        if self.pool == "last":
+            z, w = trans(x, last_only=True)
+            return z[:, 0], w[:, 0]
         if self.pool == "mean":
+            z, w = trans(x)
             return z.mean(1), w.mean(1)
-        return z[:, -1], w[:, -1]
+        z, _ = trans(x, need_weights=False)
+        return attention_pool(self.pool_att, z)
 
     def forward(self, batch: Batch) -> Output:
-        # temporal representation: LSTMEnc then TransEnc, for the target and for every neighbour
-        h, _ = self.encoder(batch.hist)
-        if self.pos is not None:
-            h = h + self.pos[:, None]
-        z, w = self.trans(h.transpose(0, 1))  # (B, 16, 64)
-        z_t, alpha_t = self._summarise(z, w)
-        s, _ = self.encoder(batch.nbrs)
-        if self.pos is not None:
-            s = s + self.pos[:, None]
-        zn, wn = self.trans_nbr(s.transpose(0, 1))  # (Nn, 16, 64)
-        z_n, alpha_n = self._summarise(zn, wn)
+        # temporal representation: LSTMEnc then TransEnc, for the target and for every neighbour; the shared
+        # encoder (and the shared Transformer) run once over the target and neighbour sequences together
+        b = batch.size
+        h, _ = self.encoder(torch.cat([batch.hist, batch.nbrs], 1))  # (16, B + Nn, 64)
+        if self.trans_nbr is self.trans:
+            z_all, alpha_all = self._temporal(self.trans, h)
+            z_t, alpha_t, z_n, alpha_n = z_all[:b], alpha_all[:b], z_all[b:], alpha_all[b:]
+        else:
+            z_t, alpha_t = self._temporal(self.trans, h[:, :b])
+            z_n, alpha_n = self._temporal(self.trans_nbr, h[:, b:])
 
         # spatial representation: masked scatter into the 3x13 grid, then reduce it
         soc = scatter_grid(batch.mask, z_n)  # (B, 3, 13, 64)
