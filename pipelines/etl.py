@@ -26,7 +26,8 @@ import duckdb
 
 from pipelines import audit, integrity
 from pipelines.config import EtlConfig
-from pipelines.ingest import ParsedFile, file_sha256, list_raw_files, load_parsed, parse_file, plan_ingest
+from pipelines.integrity import INTEGRITY_SQL
+from pipelines.ingest import RAW_SQL, ParsedFile, file_sha256, list_raw_files, load_parsed, parse_file, plan_ingest
 from pipelines.memory import tune_process_memory
 from pipelines.publish import PUBLISH_SQL, publish_outputs
 from pipelines.report import StageReport
@@ -79,8 +80,8 @@ def step_key(*parts: Any) -> str:
 def step_code(root: Path = REPO_ROOT) -> dict[str, list[Path]]:
     """The files that version each step, in run order: its module's import closure and its SQL files."""
     # the ingest step records the audit and the datasets-present reports beside the parse (a skip replays them)
-    code = {INGEST: sorted({*code_files("pipelines.ingest", root=root), *code_files("pipelines.audit", root=root),
-                            *code_files("pipelines.integrity", root=root)})}
+    code = {INGEST: sorted({*code_files("pipelines.ingest", RAW_SQL, root), *code_files("pipelines.audit", root=root),
+                            *code_files("pipelines.integrity", INTEGRITY_SQL, root)})}
     for stage in STAGES:
         code[stage.name] = code_files(stage.module, stage.sql, root)
     code[PUBLISH] = code_files("pipelines.publish", PUBLISH_SQL, root)
@@ -100,7 +101,9 @@ def step_keys(inputs: list[list[str]], config: EtlConfig, root: Path = REPO_ROOT
 
 
 def recorded_step(db_path: Path, name: str) -> tuple[str, list[StageReport]] | None:
-    """The key and reports recorded for step ``name`` in ``db_path``, if its tables all still exist."""
+    """The key and reports recorded for step ``name`` in ``db_path``, if the file and its tables all exist."""
+    if not db_path.exists():
+        return None
     con = duckdb.connect(str(db_path), read_only=True)
     try:
         have = {
@@ -122,7 +125,6 @@ def recorded_step(db_path: Path, name: str) -> tuple[str, list[StageReport]] | N
 
 def record_step(db_path: Path, name: str, key: str, reports: list[StageReport], tables: Sequence[str]) -> None:
     with connect(db_path) as con:
-        con.execute("create schema if not exists meta")
         con.execute(sql_text("meta/step_keys"))
         con.execute(
             f"insert or replace into {META_TABLE} values (?, ?, ?, ?, now())",

@@ -12,18 +12,15 @@ The tables mirror the folder: an unchanged file (same sha256 and parser version)
 file replaces its own rows, and the rows of a file that left the folder are removed.
 
 ``parse_file`` is pure (one file -> Parquet under a work folder, no database), so files can be parsed in
-parallel; ``load_parsed`` is the single writer. ``ingest_folder`` does both.
+parallel; ``load_parsed`` is the single writer. :func:`pipelines.etl.ingest_step` runs both (the ETL's only
+ingest sequence). The tables' DDL is ``sql/raw/<table>.sql``.
 """
 
 from __future__ import annotations
 
 import hashlib
-import os
-import shutil
 import stat
-import tempfile
 import time
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta, timezone
@@ -46,6 +43,7 @@ from pipelines.layouts import (
     read_lines,
 )
 from pipelines.report import StageReport
+from pipelines.stages.common import sql_text
 from pipelines.versions import code_files, code_hash
 from schemas.raw import (
     DATASETS,
@@ -64,7 +62,6 @@ __all__ = [
     "IngestPlan",
     "ParsedFile",
     "file_sha256",
-    "ingest_folder",
     "list_raw_files",
     "load_parsed",
     "parse_file",
@@ -402,11 +399,10 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
 
 
 # -- load (the single writer) --------------------------------------------------------------------------------
-def _ddl(table: str, columns: dict[str, str]) -> str:
-    return f"create table {table} ({', '.join(f'{c} {t}' for c, t in columns.items())})"
-
-
 _TABLES = {"raw.trajectories": RAW_COLUMNS, "raw.rejects": REJECT_COLUMNS, "raw.ingest_log": INGEST_LOG_COLUMNS}
+"""The raw tables and their column contract (schemas.raw); the DDL of each is ``sql/raw/<table>.sql``."""
+RAW_SQL = tuple(f"raw/{t.split('.')[1]}" for t in _TABLES)
+"""The SQL files of the raw tables (they version the ingest step, pipelines.etl.step_code)."""
 
 
 def _table_columns(con: duckdb.DuckDBPyConnection, table: str) -> dict[str, str] | None:
@@ -422,15 +418,14 @@ def _table_columns(con: duckdb.DuckDBPyConnection, table: str) -> dict[str, str]
 def _ensure_tables(con: duckdb.DuckDBPyConnection) -> None:
     """Creates the raw tables; tables of an older column contract are dropped (their files are parsed again,
     since their log goes with them)."""
-    con.execute("create schema if not exists raw")
     current = {t: _table_columns(con, t) for t in _TABLES}
     if any(current[t] is not None and current[t] != cols for t, cols in _TABLES.items()):
         for t in _TABLES:
             con.execute(f"drop table if exists {t}")
         current = dict.fromkeys(_TABLES)
-    for t, cols in _TABLES.items():
+    for t, sql in zip(_TABLES, RAW_SQL):
         if current[t] is None:
-            con.execute(_ddl(t, cols))
+            con.execute(sql_text(sql))
 
 
 def _read_log(db_path: Path) -> dict[str, dict]:
@@ -599,33 +594,3 @@ def plan_ingest(raw_dir: Path, db_path: Path) -> IngestPlan:
         else:
             plan.to_parse.append(p)
     return plan
-
-
-def _parse_all(files: list[Path], work_dir: Path, config: EtlConfig, workers: int) -> list[ParsedFile]:
-    if workers <= 1 or len(files) <= 1:
-        return [parse_file(p, work_dir, config) for p in files]
-    # Threads, not processes: Polars, hashlib and file reads release the GIL, and threads need no spawn
-    # (Polars' pool does not survive a fork) nor a __main__ guard in the caller.
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(lambda p: parse_file(p, work_dir, config), files))
-
-
-def ingest_folder(
-    raw_dir: Path, db_path: Path, config: EtlConfig = EtlConfig(), workers: int | None = None
-) -> list[StageReport]:
-    """Ingests the raw folder into ``db_path`` (a private build copy, see schemas.warehouse): parses the new
-    and changed files (``workers`` processes, default: one per core, at most one per file) and loads them;
-    returns one StageReport per file in the folder and per file removed from it."""
-    db_path = Path(db_path)
-    plan = plan_ingest(Path(raw_dir), db_path)
-    workers = min(len(plan.to_parse), os.cpu_count() or 1) if workers is None else workers
-    db_path.parent.mkdir(parents=True, exist_ok=True)
-    work_dir = Path(tempfile.mkdtemp(prefix=".ingest-", dir=db_path.parent))
-    try:
-        parsed = _parse_all(plan.to_parse, work_dir, config, workers)
-        loaded = load_parsed(db_path, parsed, plan.names)
-    finally:
-        shutil.rmtree(work_dir, ignore_errors=True)
-    by_file = {r.stage: r for r in loaded + plan.unchanged}
-    ordered = [by_file.pop(f"ingest:{n}") for n in plan.names if f"ingest:{n}" in by_file]
-    return ordered + list(by_file.values())

@@ -31,6 +31,7 @@ import duckdb
 from pipelines.ingest import file_sha256
 from pipelines.layouts import IngestError
 from pipelines.report import StageReport
+from pipelines.stages.common import sql_text
 from schemas.raw import DATASETS
 from schemas.warehouse import SPLITS, Warehouse, WarehouseError
 
@@ -38,6 +39,8 @@ SIDECAR = ".ngsim-synth.json"
 """Written by `ngsim synth` into the raw folder: generator, version, seed, minutes, format, noise, files."""
 PROVENANCE_TABLE = "meta.provenance"
 """One row (``provenance`` JSON) recorded by the ETL after ingestion, read by the publish step."""
+INTEGRITY_SQL = ("meta/provenance",)
+"""The DDL this module runs (``sql/meta/provenance.sql``); it versions the ingest step with this module."""
 UNCHECKED_SCHEMAS = ("meta",)
 VERIFY_STAGE = "verify published warehouse"
 PUBLISHED_SAMPLES = {"train": 5_922_867, "val": 859_769, "test": 1_505_756}
@@ -118,8 +121,7 @@ def record_provenance(db_path: Path, raw_dir: Path) -> dict:
     try:
         files = con.execute("select source_file, sha256, size_bytes from raw.ingest_log order by 1").fetchall()
         block = provenance(files, read_sidecar(raw_dir))
-        con.execute("create schema if not exists meta")
-        con.execute(f"create or replace table {PROVENANCE_TABLE} (provenance varchar)")
+        con.execute(sql_text(INTEGRITY_SQL[0]))
         con.execute(f"insert into {PROVENANCE_TABLE} values (?)", [json.dumps(block, sort_keys=True)])
     finally:
         con.close()

@@ -2,6 +2,8 @@
 -- inputs, code and options, see pipelines/etl.py), the tables it wrote (a JSON list) and its stage reports
 -- (JSON). Written in the same DuckDB file as those tables, so it is published or lost together with them.
 
+create schema if not exists meta;
+
 create table if not exists meta.step_keys (
     step varchar primary key,
     key varchar,

@@ -10,7 +10,10 @@ from pathlib import Path
 import duckdb
 import polars as pl
 
+from pipelines import etl
+from pipelines.config import EtlConfig
 from pipelines.ingest import NOMINAL_START_MS
+from pipelines.report import StageReport
 from schemas.raw import DATAGOV_HEADER, DATASETS, FHWA_HEADER, SOURCE_COLUMNS
 
 REPO = Path(__file__).resolve().parents[2]
@@ -117,3 +120,12 @@ def oracle_csv_rows(path: Path) -> list[dict]:
 def table(db: Path, sql: str) -> pl.DataFrame:
     with duckdb.connect(str(db), read_only=True) as con:
         return con.sql(sql).pl()
+
+
+def ingest(raw: Path, db: Path, config: EtlConfig = EtlConfig()) -> list[StageReport]:
+    """The ETL's own ingest step (:func:`pipelines.etl.ingest_step`, what ``ngsim etl`` runs) on the folder
+    ``raw`` into the DuckDB file ``db``, under the key a run would give it; its per-file reports, in folder
+    order, then one per file removed from the folder."""
+    key = etl.step_keys(etl.input_digests(Path(raw)), config)[etl.INGEST]
+    result = etl.ingest_step(Path(raw), Path(db), config, key)
+    return [r for r in result.reports if r.stage.startswith("ingest:")]

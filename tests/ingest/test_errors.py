@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
-from ingest.helpers import download_name, sample_rows, table, txt_line, write_datagov, write_fhwa_csv, write_txt
+from ingest.helpers import download_name, ingest, sample_rows, table, txt_line, write_datagov, write_fhwa_csv, write_txt
 from pipelines.config import EtlConfig
-from pipelines.ingest import IngestError, ingest_folder, list_raw_files, parse_file
+from pipelines.ingest import IngestError, list_raw_files, parse_file
 from schemas.warehouse import Warehouse
 
 NAME = download_name(1)
@@ -96,10 +96,10 @@ def test_missing_folder(tmp_path):
     with pytest.raises(IngestError, match="raw folder .*nope does not exist"):
         list_raw_files(tmp_path / "nope")
     with pytest.raises(IngestError, match="does not exist"):
-        ingest_folder(tmp_path / "nope", tmp_path / "w.duckdb")
+        ingest(tmp_path / "nope", tmp_path / "w.duckdb")
     (tmp_path / "empty").mkdir()
     with pytest.raises(IngestError, match="holds no files"):
-        ingest_folder(tmp_path / "empty", tmp_path / "w.duckdb")
+        ingest(tmp_path / "empty", tmp_path / "w.duckdb")
 
 
 @pytest.mark.parametrize(
@@ -123,12 +123,12 @@ def test_fhwa_file_names_must_be_the_download_names(tmp_path):
     raw.mkdir()
     write_txt(raw / "us101-morning.txt", sample_rows(1))
     with pytest.raises(IngestError, match="us101-morning.txt: an FHWA-layout file must carry its download name"):
-        ingest_folder(raw, tmp_path / "w.duckdb")
+        ingest(raw, tmp_path / "w.duckdb")
     (raw / "us101-morning.txt").unlink()
     write_txt(raw / download_name(1), sample_rows(1))
     write_fhwa_csv(raw / download_name(1, "csv"), sample_rows(1))
     with pytest.raises(IngestError, match="trajectories-0750am-0805am.csv and trajectories-0750am-0805am.txt both hold dataset 1"):
-        ingest_folder(raw, tmp_path / "w.duckdb")
+        ingest(raw, tmp_path / "w.duckdb")
 
 
 def test_a_combined_csv_period_that_an_fhwa_file_also_holds(tmp_path):
@@ -137,7 +137,7 @@ def test_a_combined_csv_period_that_an_fhwa_file_also_holds(tmp_path):
     write_txt(raw / download_name(5), sample_rows(5))
     write_datagov(raw / "combined.csv", [(sample_rows(4), "i-80"), (sample_rows(5), "i-80")])
     with pytest.raises(IngestError, match="combined.csv and trajectories-0500-0515.txt both hold dataset 5"):
-        ingest_folder(raw, tmp_path / "w.duckdb")
+        ingest(raw, tmp_path / "w.duckdb")
 
 
 def test_a_period_far_from_every_nominal_start(tmp_path):
@@ -154,7 +154,7 @@ def test_combined_csv_rejects_within_and_beyond_the_allowed_fraction(tmp_path):
     bad = "1,99,10,1118847010000,x1,2,3,4,5,6,2,1,1,1,,,,,,,0,0,0,0,us-101"
     path = write_datagov(raw / "combined.csv", [(sample_rows(1), "us-101")], extra=[bad])
     _fails(path, "1 of 13 data lines", "line 14, column Local_X: 'x1'", "allowed 0.000%", "--max-reject-fraction")
-    reports = ingest_folder(raw, tmp_path / "w.duckdb", EtlConfig(max_reject_fraction=0.1))
+    reports = ingest(raw, tmp_path / "w.duckdb", EtlConfig(max_reject_fraction=0.1))
     assert reports[0].rows_out == 12 and reports[0].dropped == {"unparsable (raw.rejects)": 1}
     rej = table(tmp_path / "w.duckdb", "select * from raw.rejects")
     assert rej.select("source_file", "line_number", "column_name", "value").rows() == [("combined.csv", 14, "Local_X", "x1")]
@@ -167,14 +167,14 @@ def test_a_failed_ingest_leaves_the_published_warehouse_untouched(tmp_path):
     write_txt(raw / download_name(1), sample_rows(1))
     wh = Warehouse(tmp_path / "wh")
     with wh.building() as db:
-        ingest_folder(raw, db)
+        ingest(raw, db)
     before = wh.db_path.read_bytes()
     write_txt(raw / download_name(2), sample_rows(2, vehicles=5))
     with open(raw / download_name(3), "w") as fh:
         fh.write(txt_line(sample_rows(3)[0]) + "\n" + "1 2 3\n")
     with pytest.raises(IngestError, match="trajectories-0820am-0835am.txt: 1 of 2 lines"):
         with wh.building() as db:
-            ingest_folder(raw, db)
+            ingest(raw, db)
     assert wh.db_path.read_bytes() == before
     assert sorted(p.name for p in wh.build_dir.iterdir()) == ["ngsim.duckdb.lock"]
     assert table(wh.db_path, "select distinct source_file from raw.trajectories")["source_file"].to_list() == [download_name(1)]

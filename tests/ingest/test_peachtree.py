@@ -7,9 +7,9 @@ import math
 
 import polars as pl
 
-from ingest.helpers import PEACHTREE, oracle_csv_rows, sample_rows, table, write_datagov
+from ingest.helpers import PEACHTREE, ingest, oracle_csv_rows, sample_rows, table, write_datagov
 from pipelines.config import EtlConfig
-from pipelines.ingest import _parse_by_line, ingest_folder, parse_file
+from pipelines.ingest import _parse_by_line, parse_file
 from pipelines.layouts import detect_layout, read_clean
 
 
@@ -49,7 +49,7 @@ def test_peachtree_is_skipped_and_counted(tmp_path):
     raw.mkdir()
     (raw / PEACHTREE.name).write_bytes(PEACHTREE.read_bytes())
     n = len(oracle_csv_rows(PEACHTREE))
-    reports = ingest_folder(raw, tmp_path / "w.duckdb", EtlConfig())
+    reports = ingest(raw, tmp_path / "w.duckdb", EtlConfig())
     assert len(reports) == 1
     r = reports[0]
     assert (r.rows_in, r.rows_out) == (n, 0)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import duckdb
 import polars as pl
 import pytest
 from pandera.errors import SchemaError, SchemaErrors
 
-from ingest.helpers import download_name, sample_rows, write_txt
-from pipelines.ingest import IngestError, ingest_folder, parse_file
+from ingest.helpers import download_name, ingest, sample_rows, write_txt
+from pipelines.ingest import IngestError, parse_file
 from pipelines.layouts import POLARS_TYPES
+from pipelines.stages.common import sql_text
 from schemas.raw import INGEST_LOG_COLUMNS, RAW_COLUMNS, REJECT_COLUMNS, IngestLog, RawReject, RawTrajectory
 
 
@@ -22,6 +24,21 @@ def test_models_follow_the_column_contracts(model, contract):
     for name, duck in contract.items():
         want = pl.Datetime("us") if duck == "TIMESTAMP" else POLARS_TYPES[duck]
         assert schema.columns[name].dtype.type == want, name
+
+
+@pytest.mark.parametrize(
+    "table, contract",
+    [("raw.trajectories", RAW_COLUMNS), ("raw.rejects", REJECT_COLUMNS), ("raw.ingest_log", INGEST_LOG_COLUMNS)],
+)
+def test_the_ddl_in_sql_raw_follows_the_column_contracts(table, contract):
+    # sql/raw/<table>.sql is what ingestion runs; schemas/raw.py's columns are what it writes and checks
+    schema, name = table.split(".")
+    with duckdb.connect() as con:
+        con.execute(sql_text(f"{schema}/{name}"))
+        got = con.execute(
+            "select column_name, data_type from information_schema.columns "
+            "where table_schema = ? and table_name = ? order by ordinal_position", [schema, name]).fetchall()
+    assert got == list(contract.items())
 
 
 @pytest.fixture
@@ -57,7 +74,7 @@ def test_an_implausible_value_stops_the_ingest(tmp_path):
     rows[5]["v_class"] = 9
     write_txt(raw / download_name(1), rows)
     with pytest.raises(IngestError, match=r"trajectories-0750am-0805am.txt: .*line 6, column v_Class: 9, expected 1 to 3"):
-        ingest_folder(raw, tmp_path / "w.duckdb")
+        ingest(raw, tmp_path / "w.duckdb")
 
 
 def test_load_parsed_refuses_parquet_of_another_schema(tmp_path):

@@ -8,8 +8,7 @@ import random
 import polars as pl
 import pytest
 
-from ingest.helpers import FHWA_COLS, table
-from pipelines.ingest import ingest_folder
+from ingest.helpers import FHWA_COLS, ingest, table
 from schemas.raw import SOURCE_COLUMNS
 
 pytestmark = pytest.mark.slow
@@ -38,7 +37,7 @@ def warehouses(tmp_path_factory):
             elif layout == "fhwa-csv":
                 writers.write_fhwa_csv(df, raw / name.replace(".txt", ".csv"))
         db = root / f"{layout}.duckdb"
-        out[layout] = (raw, db, ingest_folder(raw, db))
+        out[layout] = (raw, db, ingest(raw, db))
     return out
 
 

@@ -6,8 +6,7 @@ from __future__ import annotations
 import pytest
 
 from pipelines.audit import REUSE_GAP_FRAMES, SuspiciousData, audit_database, audit_step
-from pipelines.ingest import ingest_folder
-from tests.ingest.helpers import download_name, sample_rows, write_txt
+from tests.ingest.helpers import download_name, ingest, sample_rows, write_txt
 
 NAME = download_name(4)
 
@@ -17,7 +16,7 @@ def _audit(tmp_path, rows):
     raw.mkdir()
     write_txt(raw / NAME, rows)
     db = tmp_path / "w.duckdb"
-    ingest_folder(raw, db)
+    ingest(raw, db)
     return db, {f.kind.split(" (")[0]: f for f in audit_database(db).findings}
 
 

@@ -15,11 +15,12 @@ import numpy as np
 import polars as pl
 import pytest
 
-from pipelines.ingest import ingest_folder, list_raw_files
+from pipelines.ingest import list_raw_files
 from pipelines.synth import realism, writers
 from pipelines.synth.api import period_seed, simulate_periods
 from pipelines.synth.cli import SIDECAR, run_dataset
 from pipelines.synth.sim import SIM_VERSION
+from tests.ingest.helpers import ingest
 
 JOBS = [("us-101", 0), ("i-80", 1)]
 MINUTES = 3.0
@@ -122,8 +123,8 @@ def test_combined_csv_disorder_ingests_to_the_same_rows(tmp_path):
     messy.mkdir()
     writers.write_datagov_csv(parts, ordered / writers.DATAGOV_FILE)
     writers.write_datagov_csv(parts, messy / writers.DATAGOV_FILE, writers.Disorder(seed=5))
-    ingest_folder(ordered, tmp_path / "a.duckdb")
-    ingest_folder(messy, tmp_path / "b.duckdb")
+    ingest(ordered, tmp_path / "a.duckdb")
+    ingest(messy, tmp_path / "b.duckdb")
     a, b = _raw_rows(tmp_path / "a.duckdb"), _raw_rows(tmp_path / "b.duckdb")
     key = ["dataset_id", "vehicle_id", "frame_id"]
     # the same distinct rows (the staging dedup removes exact duplicates, README "Deviations")
