@@ -12,7 +12,7 @@ What it does, in order:
 3. Per model and 0.2 s step: RMSE (m), with a 95 % interval from a bootstrap over test vehicles and seeds
    (:mod:`trajmodel.stats`: samples of one vehicle are not independent; the estimate is the mean over seeds of
    each seed's RMSE, the interval resamples vehicles and seeds); ADE and FDE (m) over the samples whose future
-   reaches the last step; NLL per step (nats, per ft^2 as in the reference) for the probabilistic cs-lstm-m, with
+   reaches the last step; NLL per step (nats, per ft^2 as in the reference; the same interval) for the probabilistic cs-lstm-m, with
    its minADE/minFDE over its 6 maneuver modes beside the most-likely-mode RMSE; the RMSE by maneuver (keep
    lane, left, right: the lateral label; braking: the longitudinal label, any lateral one).
 4. Paired differences model - sta-lstm on the same samples and the same resampled vehicles; a difference whose
@@ -142,7 +142,8 @@ class ScoredSet:
 
 def reduce_scores(sc: dict, ts: ScoredSet) -> dict:
     """Per-vehicle sums of one run's per-sample errors (feet): sq/cnt (G, C, T); ade/fde/full (C, 1) over the
-    samples with the whole horizon; min_ade/min_fde for multimodal models; nll (T,) means."""
+    samples with the whole horizon; min_ade/min_fde for multimodal models; nll (C, T) sums for probabilistic ones
+    (over the existing steps, as cnt[0] counts them)."""
     sq, exists, dist = sc["sq"], sc["exists"], sc["dist"]
     full = exists[:, -1]
     out = {
@@ -151,7 +152,7 @@ def reduce_scores(sc: dict, ts: ScoredSet) -> dict:
         "full": stats.cluster_sums(full[:, None], ts.codes, ts.n_clusters),
         "ade": stats.cluster_sums((dist.mean(1) * full)[:, None], ts.codes, ts.n_clusters),
         "fde": stats.cluster_sums((dist[:, -1] * full)[:, None], ts.codes, ts.n_clusters),
-        "nll": None if sc["nll_sum"] is None else (sc["nll_sum"] / np.maximum(sc["nll_count"], 1)).tolist(),
+        "nll": None if sc["nll"] is None else stats.cluster_sums(sc["nll"], ts.codes, ts.n_clusters),
     }
     if sc["min_dist"] is not None:
         out["min_ade"] = stats.cluster_sums((sc["min_dist"].mean(1) * full)[:, None], ts.codes, ts.n_clusters)
@@ -183,15 +184,17 @@ def model_statistics(reduced: dict[str, list[dict]], weights: np.ndarray, baseli
             if key in runs[0]:
                 e[key] = stats.estimate(np.stack([r[key] for r in runs]), runs[0]["full"], weights, root=False,
                                         seed=2000 + i)
+        if runs[0]["nll"] is not None:  # same cluster-and-seed bootstrap as the RMSE: a mean over existing steps
+            e["nll"] = stats.estimate(np.stack([r["nll"] for r in runs]), runs[0]["cnt"][0], weights, root=False,
+                                      seed=3000 + i)
         est[model] = e
-        nll = [r["nll"] for r in runs if r["nll"] is not None]
         out[model] = {
             "rmse": {name: _est_dict(e[f"rmse:{name}"], FT_TO_M) for name in GROUPS},
             "count": {name: runs[0]["cnt"][g].sum(0).astype(int).tolist() for g, name in enumerate(GROUPS)},
             "vehicles": {name: int((runs[0]["cnt"][g][:, 0] > 0).sum()) for g, name in enumerate(GROUPS)},
             "full_horizon_samples": int(runs[0]["full"].sum()),
             **{key: _est_dict(e[key], FT_TO_M) for key in ("ade", "fde", "min_ade", "min_fde") if key in e},
-            "nll": np.mean(nll, 0).tolist() if nll else None,
+            "nll": _est_dict(e["nll"]) if "nll" in e else None,  # nats per ft^2, not scaled
         }
     if baseline in est:
         for model, e in est.items():
@@ -259,13 +262,14 @@ def score_run(wh: Path, run_id: str, data, ts: ScoredSet, protocol: str, device,
     red = reduce_scores(sc, ts)
     sq, cnt = red["sq"][0].sum(0), red["cnt"][0].sum(0)
     rmse_ft = np.sqrt(sq / np.maximum(cnt, 1))
+    nll = None if red["nll"] is None else red["nll"].sum(0) / np.maximum(cnt, 1)
     horizon = horizons(protocol)
     eval_id = f"bench-{run_id}"
     now = utc_now()
     append_results(wh, [
         {"eval_id": eval_id, "run_id": run_id, "model": row["model"], "split": "test", "protocol": protocol,
          "step": i + 1, "horizon_s": horizon[i], "rmse_m": float(rmse_ft[i] * FT_TO_M), "rmse_ft": float(rmse_ft[i]),
-         "nll": None if red["nll"] is None else red["nll"][i], "count": int(cnt[i]),
+         "nll": None if nll is None else float(nll[i]), "count": int(cnt[i]),
          "n_samples": int(ts.index.shape[0]), "data_version": manifest.get("data_version"),
          "data_source": data_source(manifest), "evaluated_utc": now}
         for i in range(len(horizon))
@@ -313,7 +317,7 @@ def main_table(result: dict) -> tuple[list[str], list[list[str]]]:
     rows = []
     for model, m in result["models"].items():
         r = m["rmse"]["all"]
-        nll = "" if m["nll"] is None else f"{m['nll'][-1]:.3f}"
+        nll = "" if m["nll"] is None else f"{m['nll']['value'][-1]:.3f} [{m['nll']['low'][-1]:.3f}, {m['nll']['high'][-1]:.3f}]"
         rows.append([model, stopped_by(result["runs"][model]),
                      *[fmt_ci(r["value"][i], r["low"][i], r["high"][i]) for i in steps],
                      fmt_ci(m["ade"]["value"][0], m["ade"]["low"][0], m["ade"]["high"][0]),
@@ -371,7 +375,8 @@ def markdown(result: dict) -> str:
              describe(result) + ".", "",
              f"RMSE (m) per horizon, mean over seeds with its 95 % interval [low, high]; {result['method']}. "
              "ADE/FDE (m) over the samples whose future reaches the last step; NLL (cs-lstm-m only) of the "
-             "mixture of its 6 maneuver modes, nats per ft^2 as in the reference.", ""]
+             "mixture of its 6 maneuver modes, nats per ft^2 as in the reference, mean over seeds with its 95 % "
+             "interval from the same bootstrap.", ""]
     lines += _md(*main_table(result))
     if result["baseline"]:
         lines += ["", f"## Paired differences to {result['baseline']} (m; negative = better than {result['baseline']})", "",

@@ -187,6 +187,8 @@ def evaluate(
         res = evaluate_run(warehouse, run, split.value, max_samples=max_samples, device=device.value)
     except _handled() as err:
         _fail(err)
+    if res["checkpoint"] != "best.pt":
+        console.print(f"note: run {run} predates best.pt; scored its {res['checkpoint']} (the weights after its last epoch)")
     _print_result(res)
     console.print(f"written: {res['reports']['csv']}, {res['reports']['md']}, {res['reports']['png']}")
 
@@ -361,23 +363,27 @@ def ablate(
 @app.command("train-all")
 def train_all(
     warehouse: Path = typer.Option(DEFAULT_WAREHOUSE, help="Warehouse folder."),
-    epochs: Optional[int] = typer.Option(None, help="Epochs per learned model (default: the quick recipe)."),
-    max_samples: Optional[int] = typer.Option(None, help="Training samples per epoch (default: the quick recipe)."),
-    eval_samples: Optional[int] = typer.Option(None, help="Test samples scored per model (default: the quick recipe)."),
+    budget: float = typer.Option(DEFAULT_BUDGET_MIN, help="Minutes of training in total, split equally over the learned "
+                                 "models (as for benchmark); 0: no limit."),
+    recipe: Recipe = typer.Option(Recipe.quick, help="Training recipe (the benchmark's)."),
+    epochs: Optional[int] = typer.Option(None, help="Maximum epochs per learned model (default: the recipe's)."),
+    max_samples: Optional[int] = typer.Option(None, help="Training samples per epoch (default: the recipe's)."),
+    eval_samples: Optional[int] = typer.Option(None, help="Test samples scored per model, evenly spaced (default: all)."),
     models: str = typer.Option("", help="Comma-separated subset (default: hybrid, sta-lstm and every baseline)."),
-    lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: the quick recipe's 1e-2)."),
+    lr: Optional[float] = typer.Option(None, help="Adam learning rate (default: the recipe's)."),
     device: Device = typer.Option(Device.auto, help="Where to train and score."),
     seed: int = typer.Option(0, help="Seed."),
     progress: bool = typer.Option(True, help="Show progress bars."),
 ) -> None:
-    """Train hybrid, sta-lstm and the baselines briefly, evaluate each on test, print `compare`."""
+    """Train hybrid, sta-lstm and the baselines once with the benchmark's recipe, evaluate each on test, print
+    `compare` (one seed: `trajmodel benchmark` gives the intervals)."""
     from trajmodel.compare import compare as run_compare
     from trajmodel.trainall import train_all as run_all
 
     try:
-        results = run_all(warehouse, epochs=epochs, max_samples=max_samples, eval_samples=eval_samples,
-                          models=[m for m in models.split(",") if m] or None, lr=lr, device=device.value, seed=seed,
-                          progress=progress, log=console.print)
+        results = run_all(warehouse, budget_min=budget, recipe=_value(recipe), epochs=epochs, max_samples=max_samples,
+                          eval_samples=eval_samples, models=[m for m in models.split(",") if m] or None, lr=lr,
+                          device=device.value, seed=seed, progress=progress, log=console.print)
         rows, files = run_compare(warehouse, "sta", "test")
     except _handled() as err:
         _fail(err)

@@ -15,11 +15,11 @@ import numpy as np
 import torch
 
 from trajmodel.data import STEP, SplitData, fut_len, open_split
-from trajmodel.losses import mixture_nll_per_step
+from trajmodel.losses import gaussian_nll, mixture_nll
 from trajmodel.metrics import FT_TO_M, StepErrors
 from trajmodel.models import build_model
 from trajmodel.runs import append_results, data_source, get_run, run_dir, utc_now
-from trajmodel.train import load_checkpoint, pick_device
+from trajmodel.train import load_weights, pick_device
 
 FRAME_S = 0.1
 
@@ -68,7 +68,8 @@ def sta_eval_index(data: SplitData, batch_size: int = 128) -> torch.Tensor:
 def score_samples(model, data: SplitData, protocol: str, device, index: torch.Tensor, batch_size: int = 1024) -> dict:
     """Per-sample errors of ``model`` on samples ``index`` (feet): ``sq`` (N, T) squared Euclidean error,
     ``dist`` (N, T) Euclidean error, ``exists`` (N, T) whether the step exists (errors are 0 where it does not);
-    ``nll_sum``/``nll_count`` (T,) for probabilistic models (else None); for models with maneuver modes
+    ``nll`` (N, T) each sample's NLL per step for probabilistic models (0 where the step does not exist; else
+    None); for models with maneuver modes
     (cs-lstm-m) ``min_dist`` (N, T) the errors of the mode with the smallest mean error over the sample's
     existing steps (minADE) and ``min_final`` (N,) the smallest error at the sample's last step over the modes
     (minFDE). The point prediction is ``model.predict``'s (cs-lstm-m: the most likely maneuver's mean, as the
@@ -81,8 +82,7 @@ def score_samples(model, data: SplitData, protocol: str, device, index: torch.Te
     multimodal = hasattr(model, "modes")
     min_dist = np.zeros((n, t), np.float64) if multimodal else None
     min_final = np.zeros(n, np.float64) if multimodal else None
-    nll_sum = np.zeros(t, np.float64) if model.probabilistic else None
-    nll_count = np.zeros(t, np.int64) if model.probabilistic else None
+    nll = np.zeros((n, t), np.float64) if model.probabilistic else None
     for start in range(0, n, batch_size):
         batch = data.batch(index[start:start + batch_size], protocol).to(device)
         m = batch.op_mask[..., 0]  # (T, B)
@@ -98,24 +98,22 @@ def score_samples(model, data: SplitData, protocol: str, device, index: torch.Te
             last = (m.sum(0).long() - 1).clamp(min=0)  # (B,) the sample's last existing step
             min_final[sl] = mode_dist[:, last, cols].min(0).values.double().cpu().numpy()
             if model.probabilistic:
-                s_, c_ = mixture_nll_per_step(preds, weights, batch.fut, batch.op_mask)
+                nll[sl] = (mixture_nll(preds, weights, batch.fut) * m).T.double().cpu().numpy()
         else:
-            pred = model.predict(batch).pred[..., :2]
+            out = model.predict(batch).pred
+            pred = out[..., :2]
             if model.probabilistic:
-                s_, c_ = model.nll_per_step(batch)
-        if model.probabilistic:
-            nll_sum += s_.double().cpu().numpy()
-            nll_count += c_.cpu().numpy().astype(np.int64)
+                nll[sl] = (gaussian_nll(out, batch.fut) * m).T.double().cpu().numpy()
         sq[sl] = (((pred.double() - batch.fut.double()) ** 2).sum(-1) * m.double()).T.cpu().numpy()
         exists[sl] = (m > 0).T.cpu().numpy()
-    return {"sq": sq, "dist": np.sqrt(sq), "exists": exists, "nll_sum": nll_sum, "nll_count": nll_count,
-            "min_dist": min_dist, "min_final": min_final}
+    return {"sq": sq, "dist": np.sqrt(sq), "exists": exists, "nll": nll, "min_dist": min_dist, "min_final": min_final}
 
 
 def load_run_model(warehouse_dir: Path, run_id: str, device="cpu"):
-    """(run row, model with the checkpoint's weights)."""
+    """(run row, model with the weights it is scored with): best.pt, the best validation loss; for a run made
+    before best.pt existed, its checkpoint.pt (trajmodel.train.load_weights). The row's ``checkpoint`` names the file."""
     run = get_run(warehouse_dir, run_id)
-    ckpt = load_checkpoint(run_dir(warehouse_dir, run_id) / "best.pt", run["model"])  # the best validation loss (trajmodel/train.py)
+    ckpt, run["checkpoint"] = load_weights(run_dir(warehouse_dir, run_id), run["model"])
     cfg = ckpt["config"]
     model = build_model(run["model"], fut_len(cfg["protocol"]), **cfg.get("model_options", {}))
     model.load_state_dict(ckpt["state_dict"])
@@ -150,6 +148,7 @@ def evaluate_run(warehouse_dir: Path, run_id: str, split: str = "test", *, max_s
         "n_samples": n_samples, "horizon_s": [round(float(h), 3) for h in horizon],
         "rmse_ft": [float(x) for x in rmse_ft], "rmse_m": [float(x) * FT_TO_M for x in rmse_ft],
         "nll": None if nll is None else [float(x) for x in nll], "count": [int(c) for c in count],
+        "checkpoint": run["checkpoint"],
     }
     append_results(warehouse_dir, [
         {**{k: res[k] for k in ("eval_id", "run_id", "model", "split", "protocol", "data_version", "data_source",
@@ -190,7 +189,7 @@ def write_run_report(warehouse_dir: Path, res: dict) -> dict:
         f"# {res['model']} ({res['run_id']}) on {res['split']}",
         "",
         f"data_version {res['data_version']} ({res['data_source']}), {res['n_samples']} samples, "
-        f"evaluated {res['evaluated_utc']:%Y-%m-%d %H:%M:%S} UTC",
+        f"evaluated {res['evaluated_utc']:%Y-%m-%d %H:%M:%S} UTC, weights {res.get('checkpoint', 'best.pt')}",
         "",
         "| step | horizon (s) | RMSE (m) | RMSE (ft) | NLL | samples |",
         "|---:|---:|---:|---:|---:|---:|",

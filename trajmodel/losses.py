@@ -30,17 +30,21 @@ def masked_nll(pred: torch.Tensor, fut: torch.Tensor, op_mask: torch.Tensor) -> 
     return (gaussian_nll(pred, fut) * m).sum() / m.sum().clamp(min=1)
 
 
-def mixture_nll_per_step(preds: list[torch.Tensor], weights: torch.Tensor, fut: torch.Tensor, op_mask: torch.Tensor):
-    """Sum over samples and count of the NLL of a mixture of maneuver-conditioned Gaussians, per step.
+def mixture_nll(preds: list[torch.Tensor], weights: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
+    """Per (step, sample) NLL (T, B) of a mixture of maneuver-conditioned Gaussians.
 
     ``preds``: one (T, B, 5) per mode; ``weights`` (B, modes) mode probabilities. The reference's multimodal
     branch (maskedNLLTest, utils.py L199) still carries the pre-fix 0.5/rho typo; this uses the corrected
     formula of its unimodal branch for every mode (spec 5, item 10 of section 10).
     """
     log_p = torch.stack([-gaussian_nll(p, fut) for p in preds], dim=-1)  # (T, B, modes)
-    nll = -torch.logsumexp(log_p + torch.log(weights.clamp(min=1e-12))[None], dim=-1)
+    return -torch.logsumexp(log_p + torch.log(weights.clamp(min=1e-12))[None], dim=-1)
+
+
+def mixture_nll_per_step(preds: list[torch.Tensor], weights: torch.Tensor, fut: torch.Tensor, op_mask: torch.Tensor):
+    """Sum over samples and count of :func:`mixture_nll` over the existing future steps, per step."""
     m = op_mask[..., 0]
-    return (nll * m).sum(1), m.sum(1)
+    return (mixture_nll(preds, weights, fut) * m).sum(1), m.sum(1)
 
 
 def maneuver_loss(lat_pred, lon_pred, lat, lon) -> torch.Tensor:

@@ -9,7 +9,9 @@ ValueError naming the field and its CLI option):
   uses ``max_val_samples`` evenly spaced validation samples (default ``max_samples``; None: the whole split).
 - ``patience``: validations in a row without a new best validation loss before training stops
   (stop_reason 'early_stop'). Only losses of one objective are compared: cs-lstm-m changes from MSE
-  pre-training to NLL + BCE, and its best is reset then; patience never stops a run before its last objective.
+  pre-training to NLL + BCE, and its best is reset then. Patience exhausted in an earlier objective ends that
+  phase, not the run: cs-lstm-m goes on to NLL + BCE at once (the rest of its epochs and budget; ``final_phase``
+  in last.pt), with its own best and patience; each validation's objective is in history.json.
 - ``budget_s``: wall seconds for the training loop (steps and validations; None: no limit). When it is spent the
   run validates once more and stops (stop_reason 'budget'). A resumed run counts the seconds it already used.
 - ``scheduler``: "none" (constant lr, the reference), "exponential" (lr of epoch e = lr * lr_decay**e; chosen
@@ -243,12 +245,14 @@ class _LossModule(torch.nn.Module):
 
 
 def load_checkpoint(path: Path, model_name: str | None = None) -> dict:
-    """A checkpoint (best.pt or last.pt), loaded with ``weights_only=True``; checks it belongs to ``model_name``."""
+    """A checkpoint (best.pt, last.pt or a legacy checkpoint.pt), loaded with ``weights_only=True`` (datetime
+    allowed: checkpoint.pt stored its created_utc as one); checks it belongs to ``model_name``."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: the run has no checkpoint yet")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        with torch.serialization.safe_globals([datetime]):
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises UnpicklingError, RuntimeError, EOFError... for foreign files
         raise CheckpointMismatch(f"{path} is not a trajmodel checkpoint loadable with weights_only=True ({err})") from err
     if not isinstance(ckpt, dict) or "model" not in ckpt or "state_dict" not in ckpt:
@@ -259,6 +263,21 @@ def load_checkpoint(path: Path, model_name: str | None = None) -> dict:
             f"resume it with --model {ckpt['model']} or start a new run"
         )
     return ckpt
+
+
+LEGACY_CHECKPOINT = "checkpoint.pt"  # runs trained before best.pt/last.pt (d9f5d84): weights after the last epoch
+
+
+def load_weights(folder: Path, model_name: str) -> tuple[dict, str]:
+    """(checkpoint, its file name) of the weights a run is scored with: ``best.pt`` (the best validation loss);
+    for a run made before best.pt existed, its ``checkpoint.pt`` (the weights after its last epoch)."""
+    folder = Path(folder)
+    if not (folder / "best.pt").exists() and (folder / LEGACY_CHECKPOINT).exists():
+        return load_checkpoint(folder / LEGACY_CHECKPOINT, model_name), LEGACY_CHECKPOINT
+    if not (folder / "best.pt").exists():
+        raise FileNotFoundError(f"{folder} has no best.pt (nor an older run's {LEGACY_CHECKPOINT}): the run has not "
+                                f"validated yet; resume it with `trajmodel train --resume --run-id {folder.name}` or train it again")
+    return load_checkpoint(folder / "best.pt", model_name), "best.pt"
 
 
 def _save(path: Path, obj) -> None:
@@ -340,6 +359,7 @@ class _State:
     best_step: int | None = None
     best_objective: str | None = None
     bad_validations: int = 0
+    final_phase: bool = False  # patience ended an earlier objective (cs-lstm-m pre-training): the last one from now on
     last_val_step: int = -1
     stop_reason: str | None = None
     history: list = field(default_factory=list)
@@ -494,6 +514,10 @@ def _fit(cfg, model, train_data, val_data, device, out, run_row, ckpt, data_vers
     data = train_data.to(device) if device.type == "cuda" else train_data
     final_objective = model.objective(cfg.epochs - 1, cfg.epochs)
 
+    def phase_epoch(epoch: int) -> int:
+        """The epoch the model's objective is taken at: the last one once patience ended an earlier objective."""
+        return cfg.epochs - 1 if state.final_phase else epoch
+
     def lr_now() -> float:
         return float(opt.param_groups[0]["lr"])
 
@@ -507,8 +531,8 @@ def _fit(cfg, model, train_data, val_data, device, out, run_row, ckpt, data_vers
 
     def validate(epoch: int, train_loss: float | None) -> bool:
         """Validation loss, best checkpoint, scheduler, patience; True when patience is exhausted."""
-        val = validation_loss(model, val_data, cfg, epoch, cfg.epochs, device)
-        objective = model.objective(epoch, cfg.epochs)
+        val = validation_loss(model, val_data, cfg, phase_epoch(epoch), cfg.epochs, device)
+        objective = model.objective(phase_epoch(epoch), cfg.epochs)
         state.last_val_step = state.step
         if state.best_objective != objective:  # a new objective: its losses are not comparable with the old ones
             state.best_val_loss, state.best_objective, state.bad_validations = None, objective, 0
@@ -521,12 +545,19 @@ def _fit(cfg, model, train_data, val_data, device, out, run_row, ckpt, data_vers
         if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
             sched.step(val)
         state.history.append({"step": state.step, "samples": state.samples, "epoch": epoch + 1, "train_loss": train_loss,
-                              "val_loss": val, "lr": lr_now(), "wall_s": wall()})
+                              "val_loss": val, "lr": lr_now(), "wall_s": wall(), "objective": objective})
         if metrics:
             metrics.row(state.step, state.samples, epoch + 1, "val", val, lr_now(), wall())
             console.print(f"{cfg.model} epoch {epoch + 1} step {state.step}: val {val:.4f}"
                           f"{' (best)' if improved else f' (best {state.best_val_loss:.4f}, {state.bad_validations}/{cfg.patience})'}")
-        return agree(state.bad_validations >= cfg.patience and objective == final_objective)
+        exhausted = state.bad_validations >= cfg.patience
+        if agree(exhausted and objective != final_objective):
+            state.final_phase = True  # the next step and validation use the final objective; its best starts anew
+            if metrics:
+                console.print(f"{cfg.model}: patience ended the {objective} phase at step {state.step}; "
+                              f"{final_objective} from now on")
+            return False
+        return agree(exhausted and objective == final_objective)
 
     last_epoch = cfg.epochs if stop_after_epoch is None else min(cfg.epochs, stop_after_epoch)
     model.train()
@@ -546,7 +577,8 @@ def _fit(cfg, model, train_data, val_data, device, out, run_row, ckpt, data_vers
                     i = state.batch
                     batch = data.batch(order[i * cfg.batch_size:(i + 1) * cfg.batch_size], cfg.protocol).to(device)
                     with _autocast(cfg, device):
-                        loss = step_model(batch, epoch, cfg.epochs) if step_model is not model else model.loss(batch, epoch, cfg.epochs)
+                        e = phase_epoch(epoch)
+                        loss = step_model(batch, e, cfg.epochs) if step_model is not model else model.loss(batch, e, cfg.epochs)
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)

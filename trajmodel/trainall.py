@@ -1,47 +1,51 @@
-"""`train-all`: every model trained briefly on the same warehouse, evaluated on the same test samples.
+"""`train-all`: every model trained once with the benchmark's recipe, evaluated on the same test samples, compared.
 
-The quick recipe keeps the reference's Adam, batch 128, masked MSE and clip 10, cuts the samples (QUICK_EPOCHS epochs
-of QUICK_SAMPLES training samples, validation on QUICK_VAL_SAMPLES, QUICK_EVAL_SAMPLES evenly spaced test samples,
-the same for every model) and raises the learning rate to QUICK_LR, decayed by QUICK_LR_DECAY per epoch. Measured on
-the embedded default (3 simulated minutes per file, data_version 5d1eb15f7258cf89, 2026-12-13, shared 2-core CPU):
-sta-lstm after 2 x 20,000 samples reached 4.30 m at 1 s with the reference lr 1e-3 (constant) and 0.75 m with 1e-2,
-against 0.58 m for cv; with this recipe naive-lstm reached 0.449 m and sa-lstm 0.470 m (cv 0.585 m). Feet without
-normalisation make the reference models slow to reach the output scale (the reference trains 10 x 5.9 M samples).
-Time: models that encode neighbours train at about 100-300 samples/s on that busy CPU (5,000 for naive-lstm), so the
-whole command takes far longer than 5 minutes there; pass --max-samples/--epochs to trade accuracy for time.
+It is `trajmodel benchmark` with one seed and without the statistics: the recipe (:data:`trajmodel.benchmark.RECIPES`,
+"quick" by default) and the budget (minutes of training in total, split equally over the learned models' runs) are
+the benchmark's, through :func:`trajmodel.benchmark.train_config`; there are no constants of its own. Each run is
+scored by ``evaluate_run`` (eval.results, reports/<run id>/), and the CLI prints ``compare`` beside the published
+numbers. ``epochs``, ``max_samples`` and ``lr``, when given, replace the recipe's values for every learned model.
+One seed ranks nothing (run-to-run spread is as large as the published gaps): `trajmodel benchmark` does that.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
+from trajmodel.benchmark import DEFAULT_BUDGET_MIN, BenchmarkConfig, train_config
 from trajmodel.evaluate import evaluate_run
-from trajmodel.train import TrainConfig, train
+from trajmodel.models import build_model, count_parameters
+from trajmodel.train import train
 
 ORDER = ["cv", "physics-notebook", "naive-lstm", "sa-lstm", "cs-lstm", "cs-lstm-m", "sta-lstm", "hybrid"]
-QUICK_EPOCHS = 3
-QUICK_SAMPLES = 20_000
-QUICK_LR = 1e-2
-QUICK_LR_DECAY = 0.3  # 1e-2, 3e-3, 9e-4
-QUICK_VAL_SAMPLES = 4_000
-QUICK_EVAL_SAMPLES = 20_000
 
 
-def train_all(warehouse_dir: Path, *, epochs: int | None = None, max_samples: int | None = None,
-              eval_samples: int | None = None, models: list[str] | None = None, lr: float | None = None, device: str = "auto", seed: int = 0,
+def train_all(warehouse_dir: Path, *, models: list[str] | None = None, recipe: str = "quick",
+              budget_min: float | None = DEFAULT_BUDGET_MIN, epochs: int | None = None, max_samples: int | None = None,
+              lr: float | None = None, eval_samples: int | None = None, device: str = "auto", seed: int = 0,
               progress: bool = True, log: Callable[[str], None] = print) -> list[dict]:
-    """Trains and evaluates each model in turn; returns the evaluation dicts (see evaluate_run)."""
+    """Trains and evaluates each model in turn; returns the evaluation dicts (see evaluate_run). Every
+    configuration is built (and checked) before the first run starts."""
+    names = models or list(ORDER)
+    bench = BenchmarkConfig(warehouse=str(warehouse_dir), models=names, seeds=1, seed=seed, recipe=recipe,
+                            budget_min=budget_min or None, device=device)
+    bench.validate()
+    learned = [n for n in names if count_parameters(build_model(n)) > 0]
+    budget_s = bench.budget_s_per_run(len(learned))
+    overrides = {k: v for k, v in (("epochs", epochs), ("max_samples", max_samples), ("lr", lr)) if v is not None}
+    configs = [replace(train_config(bench, n, seed, budget_s), **overrides) if n in learned
+               else train_config(bench, n, seed, None) for n in names]
+    log(f"train-all: {len(names)} model(s), recipe {recipe}"
+        + (f" with {overrides}" if overrides else "")
+        + f", {'no time limit' if budget_s is None else f'{budget_s:.0f} s of training per learned model'}")
     results = []
-    for name in models or ORDER:
-        cfg = TrainConfig(warehouse=str(warehouse_dir), model=name, epochs=epochs or QUICK_EPOCHS,
-                          max_samples=max_samples or QUICK_SAMPLES, max_val_samples=QUICK_VAL_SAMPLES,
-                          lr=lr or QUICK_LR, lr_decay=QUICK_LR_DECAY, device=device, seed=seed)
-        log(f"[bold]{name}[/bold]: training {cfg.epochs} epoch(s) x {cfg.max_samples} samples, lr {cfg.lr:g}")
+    for cfg in configs:
         run_id = train(cfg, progress=progress)
-        res = evaluate_run(warehouse_dir, run_id, "test", max_samples=eval_samples or QUICK_EVAL_SAMPLES, device=device)
-        unit = "ft" if name == "physics-notebook" else "m"
+        res = evaluate_run(warehouse_dir, run_id, "test", max_samples=eval_samples, device=device)
+        unit = "ft" if cfg.model == "physics-notebook" else "m"
         last = res["rmse_ft"][-1] if unit == "ft" else res["rmse_m"][-1]
-        log(f"{name}: RMSE at {res['horizon_s'][-1]:g} s = {last:.4f} {unit} ({res['n_samples']} test samples)")
+        log(f"{cfg.model}: RMSE at {res['horizon_s'][-1]:g} s = {last:.4f} {unit} ({res['n_samples']} test samples)")
         results.append(res)
     return results

@@ -46,8 +46,7 @@ def _hand_case():
 def test_maneuver_breakdown_is_the_rmse_of_each_group_of_samples():
     ts, sq, exists = _hand_case()
     assert ts.n_clusters == 3
-    sc = {"sq": sq, "dist": np.sqrt(sq), "exists": exists, "nll_sum": None, "nll_count": None,
-          "min_dist": None, "min_final": None}
+    sc = {"sq": sq, "dist": np.sqrt(sq), "exists": exists, "nll": None, "min_dist": None, "min_final": None}
     red = reduce_scores(sc, ts)
     out = model_statistics({"m": [red]}, stats.vehicle_weights(ts.n_clusters, 200, seed=0))["m"]
     ft = 0.3048
@@ -66,6 +65,27 @@ def test_maneuver_breakdown_is_the_rmse_of_each_group_of_samples():
     assert list(out["rmse"]) == GROUPS
 
 
+def test_nll_gets_the_cluster_bootstrap_interval_of_its_per_sample_values():
+    """NLL is a mean over existing steps like the squared error: its estimate is the per-sample mean, its interval
+    the same vehicle bootstrap. Vehicle 3's samples carry a high NLL: a replicate without it is lower, one with it
+    twice higher, so the interval is wide; two seeds give the seed mean."""
+    ts, sq, exists = _hand_case()
+    nll = np.array([[1.0, 2.0], [1.0, 2.0], [1.5, 2.5], [1.5, 2.5], [6.0, 9.0], [6.0, 0.0]])
+    nll[~exists] = 0.0
+    runs = [reduce_scores({"sq": sq, "dist": np.sqrt(sq), "exists": exists, "nll": nll * k, "min_dist": None,
+                           "min_final": None}, ts) for k in (1.0, 3.0)]
+    weights = stats.vehicle_weights(ts.n_clusters, 400, seed=0)
+    out = model_statistics({"m": runs}, weights)["m"]["nll"]
+    for step in range(2):
+        mean = nll[exists[:, step], step].mean()
+        assert out["value"][step] == pytest.approx(2.0 * mean)  # mean over seeds of 1x and 3x
+        assert out["low"][step] < mean < 2.0 * mean < out["high"][step]
+        assert out["seed_sd"][step] == pytest.approx(np.std([mean, 3 * mean], ddof=1))
+    one = model_statistics({"m": runs[:1]}, weights)["m"]["nll"]
+    want = stats.estimate(runs[0]["nll"][None], runs[0]["cnt"][0], weights, root=False, seed=3000)
+    assert one["low"] == pytest.approx(want.low.tolist()) and one["high"] == pytest.approx(want.high.tolist())
+
+
 def test_per_sample_scores_agree_with_evaluate_and_min_over_modes_is_never_worse(sim_warehouse):
     data, _ = open_split(sim_warehouse, "test")
     torch.manual_seed(0)
@@ -76,7 +96,8 @@ def test_per_sample_scores_agree_with_evaluate_and_min_over_modes_is_never_worse
     cnt = sc["exists"].sum(0)
     assert cnt.tolist() == acc.count.tolist()
     assert np.sqrt(sc["sq"].sum(0) / cnt) == pytest.approx(acc.rmse_ft(), rel=1e-5)
-    assert sc["nll_sum"] / sc["nll_count"] == pytest.approx(acc.nll_mean(), rel=1e-5)
+    assert sc["nll"].sum(0) / cnt == pytest.approx(acc.nll_mean(), rel=1e-5)
+    assert np.all(sc["nll"][~sc["exists"]] == 0)
     mean_err = (sc["dist"] * sc["exists"]).sum(1) / sc["exists"].sum(1)
     min_err = (sc["min_dist"] * sc["exists"]).sum(1) / sc["exists"].sum(1)
     assert np.all(min_err <= mean_err * (1 + 1e-5))  # float32 modes against the float64 scores

@@ -5,6 +5,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from trajmodel.benchmark import DEFAULT_BUDGET_MIN, RECIPES
 from trajmodel.cli import app
 from trajmodel.evaluate import evaluate_run
 from trajmodel.runs import get_run, latest_results, latest_runs, run_dir
@@ -105,6 +106,11 @@ def test_cli_end_to_end_compare_and_attention(sim_warehouse):
     assert res.exit_code == 0, res.output
     assert "published, real NGSIM" in res.output and "measured" in res.output
     sta = [r for r in latest_runs(sim_warehouse) if r["model"] == "sta-lstm"][0]["run_id"]
+    sta_run = get_run(sim_warehouse, sta)
+    # the benchmark's recipe, one source of truth: only the options given replace its values
+    recipe = dict(RECIPES["quick"], epochs=1, max_samples=256)
+    assert {k: sta_run["config"][k] for k in recipe} == recipe
+    assert sta_run["config"]["budget_s"] == DEFAULT_BUDGET_MIN * 60  # the only learned model gets the whole budget
     res = runner.invoke(app, ["attention", "--warehouse", str(sim_warehouse), "--run", sta, "--max-samples", "300"])
     assert res.exit_code == 0, res.output
     folder = sim_warehouse / "reports" / sta

@@ -4,6 +4,8 @@ argument checks (TrainConfig and the CLI)."""
 from __future__ import annotations
 
 import csv
+import json
+from datetime import datetime
 
 import pytest
 import torch
@@ -13,6 +15,7 @@ from typer.testing import CliRunner
 from trajmodel import train as train_module
 from trajmodel.cli import app
 from trajmodel.evaluate import evaluate_run
+from trajmodel.models.baselines import CSLSTMManeuver
 from trajmodel.models.sta_lstm import STALSTM
 from trajmodel.runs import get_run, run_dir
 from trajmodel.train import TrainConfig, TrainingFailed, load_checkpoint, train
@@ -57,6 +60,48 @@ def test_early_stopping_keeps_the_best_checkpoint(sim_warehouse, monkeypatch):
     events = EventAccumulator(str(run_dir(sim_warehouse, rid) / "tb"))
     events.Reload()
     assert [e.value for e in events.Scalars("loss/val")] == [5.0, 4.0, 6.0, 7.0]
+
+
+def test_patience_ends_cs_lstm_m_pretraining_then_the_run(sim_warehouse, monkeypatch):
+    """A flat validation curve and patience 1: the MSE pre-training (5 of 8 epochs by default) ends at its second
+    validation, training and validation go on with NLL + BCE at once, and the NLL phase stops the run at its own
+    second validation (step 4). Before, patience never ended the pre-training: 5 epochs of MSE first."""
+    seen_val, seen_train = [], []
+    monkeypatch.setattr(train_module, "validation_loss", lambda model, data, cfg, epoch, total, device: seen_val.append(epoch) or 5.0)
+    original = CSLSTMManeuver.loss
+    monkeypatch.setattr(CSLSTMManeuver, "loss", lambda self, batch, epoch, total: seen_train.append(epoch) or original(self, batch, epoch, total))
+    rid = train(_cfg(sim_warehouse, model="cs-lstm-m", epochs=8, val_every=64, patience=1, run_id="pre"), progress=False)
+    monkeypatch.undo()
+    last = load_checkpoint(run_dir(sim_warehouse, rid) / "last.pt", "cs-lstm-m")
+    assert last["state"]["stop_reason"] == "early_stop" and last["step"] == 4 and last["state"]["final_phase"]
+    history = json.loads((run_dir(sim_warehouse, rid) / "history.json").read_text())
+    assert [h["objective"] for h in history] == ["mse", "mse", "nll+bce", "nll+bce"]
+    assert seen_val == [0, 0, 7, 7] and seen_train == [0, 0, 7, 7]  # epoch 7 of 8: the NLL + BCE objective
+    assert get_run(sim_warehouse, rid)["stop_reason"] == "early_stop"
+
+
+def test_a_run_from_before_best_pt_is_scored_from_its_checkpoint_pt(sim_warehouse):
+    """Runs trained before best.pt existed have only checkpoint.pt, in d9f5d84's layout (its created_utc a
+    datetime, so a plain weights_only load fails): evaluate scores it and says so; no weights at all is one
+    clear error."""
+    rid = train(_cfg(sim_warehouse, epochs=1, max_samples=128, run_id="old"), progress=False)
+    folder = run_dir(sim_warehouse, rid)
+    new = evaluate_run(sim_warehouse, rid, "test", max_samples=300, write_reports=False)
+    best = load_checkpoint(folder / "best.pt")
+    torch.save({"model": "sta-lstm", "config": best["config"], "data_version": best["data_version"], "epoch": 1,
+                "state_dict": best["state_dict"], "optim": {}, "rng": torch.get_rng_state(), "history": [],
+                "created_utc": datetime(2026, 12, 1, 9, 30)}, folder / "checkpoint.pt")
+    (folder / "best.pt").unlink()
+    (folder / "last.pt").unlink()
+    res = CliRunner().invoke(app, ["evaluate", "--warehouse", str(sim_warehouse), "--run", rid, "--max-samples", "300"])
+    assert res.exit_code == 0, res.output
+    assert "predates best.pt; scored its checkpoint.pt" in res.output
+    old = evaluate_run(sim_warehouse, rid, "test", max_samples=300, write_reports=False)
+    assert old["checkpoint"] == "checkpoint.pt" and new["checkpoint"] == "best.pt" and old["rmse_ft"] == new["rmse_ft"]
+    (folder / "checkpoint.pt").unlink()
+    res = CliRunner().invoke(app, ["evaluate", "--warehouse", str(sim_warehouse), "--run", rid])
+    assert res.exit_code == 1 and "has no best.pt (nor an older run's checkpoint.pt)" in res.output
+    assert "Traceback" not in res.output
 
 
 def test_budget_stops_after_one_step_and_validates(sim_warehouse):
