@@ -16,17 +16,26 @@ steps (ft^2; the two follow the same batches from the same weights, so they agre
 something), with the load average before and after. On CUDA (when available) our path is also timed on the
 device: the split's tensors on the GPU, bf16 autocast, at the batch sizes of ``--cuda-batches``.
 
-Measured 2026-12-16 on the shared 2-core CPU (no GPU lent), demo warehouse /work/demo-wh (data_version
-5af5a7ff54b53c7b, 1,253,161 train samples), ``--steps 15 --warmup 200``, 1 thread (the free-core default at a load
-average of 11.7 -> 15.2 from five other jobs; absolute rates are therefore low, the ratio is the result):
+Measured 2026-12-16 on the shared 2-core CPU (no GPU lent), demo warehouse /work/demo-wh3 (data_version
+42a195b6a7a6fd0d, simulator 2.0, 1,470,345 train samples), ``--steps 15 --warmup 200``, 1 CPU thread (the
+free-core default: 2 cores less the load average, rounded). The reference path runs the same model class, so a
+cheaper model raises the ratio too: the hybrid's own rate is the figure to compare across versions.
 
-    model        ours/s  ref/s  ratio  loss ours = ref (ft^2)
-    hybrid          182     70   2.6x   4.091   (below the 3x goal: its Transformer feed-forward dominates)
-    sta-lstm        448    100   4.5x   2.117
-    cs-lstm         314     51   6.2x   1.410
-    cs-lstm-m       263     46   5.8x   1.939
-    sa-lstm         187     32   5.8x   1.687
-    naive-lstm      741    179   4.1x   4.865
+    model        before (9845d91^), load 0.70 -> 1.22      after (5b4e188), load 6.18 -> 7.15 (others' jobs)
+                 ours/s  ref/s  ratio                      ours/s  ref/s  ratio
+    hybrid          445    202   2.2x                         630    161   3.9x
+    sta-lstm      1,406    344   4.1x                         718    185   3.9x
+    cs-lstm       1,435    267   5.4x                       1,353    253   5.3x
+    cs-lstm-m     1,488    334   4.5x                         875    196   4.5x
+    sa-lstm       1,778    278   6.4x                         838    133   6.3x
+    naive-lstm    7,579  1,516   5.0x                       3,581    906   4.0x
+
+The hybrid alone after the change, at load 1.22 -> 1.12 (``--models hybrid``): 1,035 ours vs 242 ref, 4.3x
+(before: 445 vs 202). The change (hybrid.py, 9845d91): pool "last" computes only the step-t query of the last
+Transformer layer, and the shared encoder runs once over targets and neighbours; same maths
+(tests/trajmodel/test_hybrid_fast.py checks outputs, weights and gradients; trained side by side from the same
+weights, old and new code give the same loss to 5-6 digits for the first ~25 steps at lr 1e-2), but the float
+rounding differs, so after 200 warm-up steps at lr 1e-2 the hybrid's loss (12.343) is not the old run's (9.330).
 """
 
 from __future__ import annotations
