@@ -17,8 +17,9 @@ import io
 import os
 import struct
 import zlib
+from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import BinaryIO
 
@@ -30,6 +31,7 @@ import scipy.io
 import typer
 
 from pipelines.integrity import verify_splits
+from pipelines.memory import tune_process_memory
 from schemas.splits import SAMPLE_COLUMNS
 from schemas.warehouse import Warehouse, WarehouseError
 
@@ -131,18 +133,54 @@ def traj_chunks(samples: pq.ParquetFile) -> Iterator[np.ndarray]:
         yield from read_column(samples, name)
 
 
+COMPRESS_THREADS = 2
+"""Blocks of one variable deflated at once (zlib releases the GIL): the train traj alone is most of the export."""
+COMPRESS_AHEAD = 4
+"""Blocks read ahead of the writer: bounds the memory to a few blocks."""
+
+
+def _deflate_block(block: bytes | np.ndarray) -> bytes:
+    """One block as raw deflate ended by a sync flush: it ends on a byte boundary, so blocks deflated apart
+    concatenate into one valid deflate stream (pigz's method)."""
+    zipper = zlib.compressobj(ZLIB_LEVEL, zlib.DEFLATED, -zlib.MAX_WBITS)
+    return zipper.compress(block) + zipper.flush(zlib.Z_SYNC_FLUSH)
+
+
+def deflate_stream(chunks: Iterator[bytes | np.ndarray]) -> Iterator[bytes]:
+    """The zlib stream (RFC 1950) of the concatenated ``chunks``, each deflated as a block of its own on
+    :data:`COMPRESS_THREADS` threads: zlib's header, the blocks in order, an empty final block and the adler32
+    of all the data. It inflates to exactly the concatenated chunks."""
+    yield zlib.compressobj(ZLIB_LEVEL).flush()[:2]  # the header zlib writes at this level
+    adler = zlib.adler32(b"")
+    with ThreadPoolExecutor(max_workers=COMPRESS_THREADS) as pool:
+        pending: deque[Future] = deque()
+        for chunk in chunks:
+            adler = zlib.adler32(chunk, adler)
+            pending.append(pool.submit(_deflate_block, chunk))
+            if len(pending) >= COMPRESS_AHEAD:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    yield zlib.compressobj(ZLIB_LEVEL, zlib.DEFLATED, -zlib.MAX_WBITS).flush(zlib.Z_FINISH)  # final, empty
+    yield struct.pack(">I", adler)
+
+
 def write_compressed(fh: BinaryIO, chunks: Iterator[bytes | np.ndarray], what: str) -> int:
     """Appends one miCOMPRESSED element holding the concatenated ``chunks`` (a whole miMATRIX element) at the
     end of ``fh``; returns the uncompressed byte count."""
     tag_pos = fh.tell()
     # The compressed byte count is known only at the end: a placeholder now, patched below.
     fh.write(_tag(MI_COMPRESSED, 0))
-    zipper = zlib.compressobj(ZLIB_LEVEL)
     written = 0
-    for chunk in chunks:
-        fh.write(zipper.compress(chunk))
-        written += memoryview(chunk).nbytes
-    fh.write(zipper.flush())
+
+    def counted() -> Iterator[bytes | np.ndarray]:
+        nonlocal written
+        for chunk in chunks:
+            written += memoryview(chunk).nbytes
+            yield chunk
+
+    for piece in deflate_stream(counted()):
+        fh.write(piece)
     end = fh.tell()
     compressed = end - tag_pos - 8
     if compressed > MAX_ELEMENT_BYTES:
@@ -222,10 +260,6 @@ def export_mat_command(warehouse: Path, out: Path) -> list[Path]:
     Two threads (zlib releases the GIL, and compression dominates): each split's tracks are compressed as a
     job of their own, so that while one thread streams the large train traj, the other compresses the train
     tracks and writes the val and test files."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    from pipelines.memory import tune_process_memory
-
     tune_process_memory()
     try:
         folder = Warehouse(warehouse).current_splits()

@@ -139,3 +139,11 @@ def test_failure_mid_stream_leaves_no_file(tmp_path, monkeypatch):
         _write(tmp_path, _samples(2000), export_mat.tracks_cells(*_tracks()))
     assert calls == list(SAMPLE_COLUMNS)[:3]
     assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_blocks_deflated_on_threads_inflate_to_the_concatenated_chunks():
+    rng = np.random.default_rng(0)
+    chunks = [b"head", rng.normal(size=300_000).astype("<f4"), b"", np.zeros(70_000, "<f4"), b"\0" * 4]
+    stream = b"".join(export_mat.deflate_stream(iter(chunks)))
+    assert zlib.decompress(stream) == b"".join(bytes(memoryview(c)) for c in chunks)  # checks the adler32 too
+    assert zlib.decompress(b"".join(export_mat.deflate_stream(iter([])))) == b""
