@@ -6,11 +6,11 @@
 - Rows sorted by Vehicle_ID then Frame_ID; frames contiguous per vehicle; Total_Frames = the vehicle's row count.
 - Global_Time (ms, UTC epoch) = the period's offset + 100 * Frame_ID.
 - Local_X/Local_Y: front centre, feet, with NGSIM's measurement errors (:class:`MeasurementErrors`, on unless
-  ``noise_ft`` is 0): correlated heavy-tailed position errors, v_Vel/v_Acc derived from the recorded positions
-  (staircase speed, acceleration clipped at +-11.2 ft/s², facts §0), Lane_ID from the recorded lateral position (so
-  it flickers near lane lines, facts §4.1), and a per-vehicle bias of the detected front edge (so queued vehicles
-  occasionally overlap). With ``noise_ft`` = 0 every column is exact: v_Vel/v_Acc the simulated ones, Lane_ID
-  from the true lateral position. Global_X/Y are a fixed rotation + offset of the recorded Local_X/Y.
+  ``noise_ft`` is 0): a slow smooth position error, a small heavy-tailed per-frame jitter, short tracking glitches
+  and rare one-frame lateral mis-detections; v_Vel/v_Acc derived from the recorded positions (staircase speed,
+  acceleration clipped at +-11.2 ft/s², facts §0); Lane_ID from the recorded lateral position (so it flickers, facts
+  §4.1); and a per-vehicle bias of the detected front edge (so queued vehicles occasionally overlap). With ``noise_ft`` = 0
+  every column is exact: v_Vel/v_Acc the simulated ones, Lane_ID from the true lateral position. Global_X/Y are a fixed rotation + offset of the recorded Local_X/Y.
 - Preceding/Following: the nearest recorded vehicle ahead/behind in the same Lane_ID in the same frame (0 =
   none); Space_Headway front centre to front centre (ft), Time_Headway = Space_Headway / v_Vel (s), 9999.99
   when v_Vel is 0, and both 0 without a preceding vehicle.
@@ -74,29 +74,47 @@ def empty_frame() -> pl.DataFrame:
 @dataclass(frozen=True)
 class MeasurementErrors:
     """NGSIM's measurement errors, as added to the simulated positions (facts §4.3, §4.4). No source gives the
-    position error in feet (§4.4), so the amplitudes are fitted: ``noise_ft`` (the stationary standard deviation
-    of the longitudinal error) and the shape below were chosen so that v_Acc and its jerk reproduce §4.3 (share
-    of |a| > 3 m/s², jerk spread and sign changes) and Lane_ID flickers about as often as in US-101 p1 (§4.1).
-    bench/realism.py prints the resulting statistics beside the facts."""
+    position error in feet (§4.4), so the amplitudes are fitted. The error has three parts:
+
+    - a slow, smooth error (a second-order Gauss-Markov process, correlated over ``tau_s``): the bulk of the
+      error in feet, which shifts a track without making it jerky (the video tracker's box drifts);
+    - a small per-frame jitter with heavy tails (Student-t): it is what v_Acc, a short second difference of the
+      recorded positions, turns into NGSIM's noisy accelerations and jerk (§4.3), while it hardly moves the
+      0.2-s displacements a constant-velocity prediction extrapolates;
+    - rare tracking glitches, the box jumping by N(0, ``glitch_ft``) for a few frames.
+
+    ``noise_ft`` is the model's one amplitude knob: the std of the slow longitudinal error, and every other
+    amplitude below (given for the default, DEFAULT_NOISE_FT) scales with it; 0 switches the model off. The
+    shape was fitted so that v_Acc and its jerk reproduce §4.3 (share of |a| > 3 m/s², jerk spread and sign
+    changes), Lane_ID flickers about as often as in US-101 p1 (§4.1), and the constant-velocity RMSE at 1 s is
+    near the published one. bench/realism.py prints the resulting statistics beside the facts."""
 
     noise_ft: float
-    """Stationary std of the longitudinal position error, ft (0 switches the whole model off)."""
-    tau_s: float = 0.3
-    """Correlation time of the position errors (AR(1)), s."""
-    tail_df: float = 3.0
-    """Degrees of freedom of the Student-t innovations (heavy tails)."""
+    """Stationary std of the slow longitudinal position error, ft (0 switches the whole model off)."""
+    tau_s: float = 2.0
+    """Correlation time of the slow error (each of its two first-order stages), s."""
+    jitter_ft: float = 0.055
+    """Std of the per-frame longitudinal jitter, ft (at the default amplitude)."""
+    tail_df: float = 2.5
+    """Degrees of freedom of the jitter's Student-t distribution (heavy tails)."""
     lateral_ratio: float = 0.5
-    """Std of the correlated lateral error relative to the longitudinal one."""
-    lateral_white_ft: float = 0.55
+    """Std of the slow lateral error relative to the longitudinal one."""
+    lateral_white_ft: float = 0.15
     """Std of an independent per-frame lateral error, ft (the detection jitter that makes Lane_ID flicker)."""
-    bias_ft: float = 0.8
+    jump_per_s: float = 0.01
+    """Rate of one-frame lateral mis-detections per vehicle and second: the box lands on a neighbouring lane's
+    markings for a frame, a lateral jump of N(0, ``jump_ft``) (facts §4.1: US-101 p1 has 570 one-sample Lane_ID
+    flickers and 143 jumps over two lanes; per-frame jitter alone large enough for those would add its own
+    error to every 0.2-s displacement, which the constant-velocity RMSE at 1 s does not leave room for)."""
+    jump_ft: float = 6.0
+    bias_ft: float = 1.5
     """Std of a per-vehicle constant offset of the detected front edge, ft (queued vehicles overlap now and then)."""
     hold_frames: int = 3
     """v_Vel is the recorded displacement over this many frames, held for as many frames (a staircase)."""
-    glitch_per_s: float = 0.7
+    glitch_per_s: float = 0.2
     """Rate of tracking glitches per vehicle and second: the detected box jumps by N(0, glitch_ft) for a few frames."""
-    glitch_ft: float = 0.5
-    acc_frames: int = 4
+    glitch_ft: float = 0.6
+    acc_frames: int = 2
     """v_Acc is the second difference of the recorded positions over this many frames either side."""
     acc_clip_ft: float = 11.2
     """v_Acc saturates at this magnitude, ft/s² (facts §0)."""
@@ -105,20 +123,48 @@ class MeasurementErrors:
     def on(self) -> bool:
         return self.noise_ft > 0
 
+    @property
+    def scale(self) -> float:
+        """The amplitude relative to the default (every amplitude field is given for the default)."""
+        return self.noise_ft / DEFAULT_NOISE_FT
+
     def settings(self) -> dict:
         return asdict(self)
 
+    def longitudinal(self, rng: np.random.Generator, n: int, n_vehicles: int, vid: np.ndarray) -> np.ndarray:
+        """The error of Local_Y (ft) for n rows of vehicles `vid` (rows sorted by vehicle then frame)."""
+        k = self.scale
+        return (_smooth(rng, n, self.noise_ft, self.tau_s) + _jitter(rng, n, k * self.jitter_ft, self.tail_df)
+                + rng.normal(0.0, k * self.bias_ft, n_vehicles)[vid] + _glitches(rng, n, self.glitch_per_s,
+                                                                                 k * self.glitch_ft))
 
-def _ar1(rng: np.random.Generator, n: int, sd: float, tau_s: float, df: float) -> np.ndarray:
-    """A stationary AR(1) series of n samples at DT with std sd, correlation time tau_s and Student-t(df)
-    innovations (one series over the concatenated tracks: the correlation across a track boundary is harmless)."""
+    def lateral(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """The error of Local_X (ft) for n rows."""
+        k = self.scale
+        jumps = np.where(rng.random(n) < self.jump_per_s * DT, rng.normal(0.0, k * self.jump_ft, n), 0.0)
+        return (_smooth(rng, n, self.lateral_ratio * self.noise_ft, self.tau_s)
+                + rng.normal(0.0, k * self.lateral_white_ft, n) + jumps)
+
+
+def _smooth(rng: np.random.Generator, n: int, sd: float, tau_s: float) -> np.ndarray:
+    """A stationary second-order Gauss-Markov series of n samples at DT with std sd: white noise through two
+    first-order stages of correlation time tau_s (one series over the concatenated tracks: the correlation
+    across a track boundary is harmless). Its increments are smooth, unlike those of a first-order process."""
     if n == 0 or sd == 0:
         return np.zeros(n)
     rho = math.exp(-DT / tau_s)
-    t = rng.standard_t(df, n) / math.sqrt(df / (df - 2.0))  # unit variance
-    e = lfilter([math.sqrt(1.0 - rho * rho)], [1.0, -rho], t)
-    e[0] = t[0]
-    return sd * e
+    # variance of the doubly filtered unit white noise: (1 + rho²) / (1 - rho²)³
+    gain = sd / math.sqrt((1.0 + rho * rho) / (1.0 - rho * rho) ** 3)
+    warm = int(10 * tau_s / DT)
+    e = lfilter([gain], [1.0, -2.0 * rho, rho * rho], rng.standard_normal(n + warm))
+    return e[warm:]
+
+
+def _jitter(rng: np.random.Generator, n: int, sd: float, df: float) -> np.ndarray:
+    """Independent per-frame errors with std sd and Student-t(df) tails."""
+    if n == 0 or sd == 0:
+        return np.zeros(n)
+    return sd * rng.standard_t(df, n) / math.sqrt(df / (df - 2.0))
 
 
 def _glitches(rng: np.random.Generator, n: int, rate_per_s: float, sd_ft: float) -> np.ndarray:
@@ -206,11 +252,8 @@ def build_frame(trace: Trace, site: Site, period: Period, noise_ft: float, seed:
     local_y = y_m / FT
     local_x = x_m / FT
     if me.on:
-        bias = rng.normal(0.0, me.bias_ft, len(first))[vid]
-        local_y = local_y + _ar1(rng, n, me.noise_ft, me.tau_s, me.tail_df) + bias + _glitches(
-            rng, n, me.glitch_per_s, me.glitch_ft)
-        local_x = (local_x + _ar1(rng, n, me.lateral_ratio * me.noise_ft, me.tau_s, me.tail_df)
-                   + rng.normal(0.0, me.lateral_white_ft, n))
+        local_y = local_y + me.longitudinal(rng, n, len(first), vid)
+        local_x = local_x + me.lateral(rng, n)
     local_x = np.round(local_x, 3) + 0.0
     local_y = np.round(local_y, 3) + 0.0
     gx, gy = to_local_global(site, local_x, local_y)

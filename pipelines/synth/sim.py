@@ -41,10 +41,13 @@ from scipy.special import erfinv as _erfinv
 from pipelines.synth.model import FT, draw_vehicles, idm, min_jerk
 from pipelines.synth.sites import Period, Site
 
-SIM_VERSION = "2.0"
+SIM_VERSION = "2.1"
 """The traffic model's version, written to the sidecar: bump it whenever the simulated traffic changes
 (2.0: recording window from the first frame, stochastic car following, stop-and-go bottleneck, s1 gaps,
-heterogeneous desired speeds, log-normal lane-change durations; frame.py's measurement-error model)."""
+heterogeneous desired speeds, log-normal lane-change durations; frame.py's measurement-error model.
+2.1: measurement errors reshaped (slow smooth error, small heavy-tailed jitter, rare one-frame lateral
+mis-detections; v_Acc over +-2 frames), off-ramp traffic entering on the right-hand lanes, through traffic
+keeping off the auxiliary lane, a stronger left bias and acceleration noise, I-80 waves with a plateau)."""
 DT = 0.1
 """Time step = NGSIM frame, s (10 Hz)."""
 UPSTREAM_M = 100.0
@@ -57,19 +60,21 @@ RAMP_SPAWN_BEFORE_M = 60.0
 """On-ramp vehicles are inserted this far upstream of the ramp's visible start."""
 WARMUP_S = 120.0
 MAX_DRAIN_S = 900.0
-ACC_NOISE_SD = 0.25
+ACC_NOISE_SD = 0.35
 """Std of the drivers' acceleration noise, m/s² (faded out below 2 m/s so that stopped vehicles stay put)."""
 ACC_NOISE_TAU_S = 3.0
 NOISE_EVERY = 5
 LC_EVERY = 10
 """Steps between two MOBIL decisions (1 s)."""
 LC_COOLDOWN_S = 4.0
-LC_THRESHOLD = 1.3
+LC_THRESHOLD = 1.2
 """MOBIL threshold of a discretionary change, m/s² (with LC_NOISE it sets the rate of discretionary changes)."""
 LC_NOISE = 0.2
 """Scale of the logistic noise on a discretionary lane-change score, m/s²."""
-LEFT_BIAS = 0.5
-AUX_PENALTY = 0.3
+LEFT_BIAS = 0.8
+AUX_PENALTY = 1.5
+EXIT_LANE_POWER = 3.0
+"""How strongly off-ramp traffic enters on the right-hand lanes (the exit share of main lane k grows as k**power)."""
 HOV_TIME_GAP_FACTOR = 0.75
 LC_BASE_S = 4.0
 """Median duration of a lateral lane-change motion (facts §4.1: log-normal, speed dependent)."""
@@ -187,6 +192,14 @@ class World:
         self.slot_lane = np.array(list(range(1, site.main_lanes + 1)) + [site.ramp_lane])
         self.slot_y0 = np.where(self.slot_lane == site.ramp_lane, self.g.ramp_start - RAMP_SPAWN_BEFORE_M, -UPSTREAM_M)
         self.slot_vfree = np.where(self.slot_lane == site.ramp_lane, V_FREE_RAMP, V_FREE_MAIN)
+        # Vehicles bound for the off-ramp mostly enter on the right-hand lanes (weights growing with the lane
+        # number, averaging 1 over the entry-lane shares), so that the changes among lanes 1-5 stay mostly
+        # leftward (issue 10: about 3.5 left for each right change).
+        k = np.arange(1, site.main_lanes + 1, dtype=float)
+        wgt = k ** EXIT_LANE_POWER
+        wgt /= float(np.dot(site.entry_lane_shares, wgt))
+        self.exit_weight = np.zeros(MAX_LANES)
+        self.exit_weight[1:site.main_lanes + 1] = wgt
         self.arrivals = self._arrivals(np.random.default_rng([seed, 4]))
         # The bottleneck per step (interpolated over the recording clock).
         pts = np.array(period.bottleneck, dtype=float)
@@ -198,7 +211,7 @@ class World:
             ph = np.random.default_rng([seed, 5]).uniform(0, 2 * np.pi, 2)
             sw = 0.7 * np.sin(2 * np.pi * t_rel / period.wave_period_s + ph[0]) + 0.3 * np.sin(
                 2 * np.pi * t_rel / (0.43 * period.wave_period_s) + ph[1])
-            self.vcap = np.maximum(self.vcap + period.wave_amp * sw, 0.3)
+            self.vcap = np.clip(self.vcap + period.wave_amp * sw, 0.3, period.wave_top)
         self.tfac = np.interp(t_rel, pts[:, 0], pts[:, 2])
         self.done = False
         self.stats = dict(lane_changes=0, mandatory=0, clamps=0, inserted=0, steps=0)
@@ -257,7 +270,7 @@ class World:
         C[F_A] = p["a"][ids]
         C[F_B] = p["b"][ids]
         C[F_POL] = p["polite"][ids]
-        share = np.where(ramp, self.site.ramp_exit_share, self.site.exit_share)
+        share = np.where(ramp, self.site.ramp_exit_share, self.site.exit_share * self.exit_weight[lanes.astype(int)])
         C[F_EXIT] = p["u_exit"][ids] < share
         C[F_RAMP] = ramp
         C[F_ENTRY] = np.where(ramp, self.g.ramp_start, 0.0)

@@ -56,6 +56,9 @@ class Period:
     """Amplitude of the stop-and-go swing of the bottleneck's speed cap, m/s (0: none)."""
     wave_period_s: float = 180.0
     """Main period of that swing, s."""
+    wave_top: float = math.inf
+    """The swinging cap never exceeds this, m/s: the waves spend their fast phase at a plateau (facts §2.2: I-80
+    downstream 30-s speeds top out near 10 m/s) and reach their slow phase, near standstill, briefly."""
 
     @property
     def first_global_ms(self) -> int:
@@ -127,7 +130,7 @@ class Site:
 
 
 def _period(site: str, index: int, nominal: datetime, lead_s: float, first_frame: int, demand, ramp, bn, trucks,
-            tgf: float = 1.0, v_max: float = 30.0, wave: tuple[float, float] = (0.0, 180.0)):
+            tgf: float = 1.0, v_max: float = 30.0, wave: tuple[float, ...] = (0.0, 180.0)):
     dataset_id = [k for k, (loc, _, _) in DATASETS.items() if loc == site][index]
     _, label, file_name = DATASETS[dataset_id]
     return Period(index, dataset_id, label, file_name, nominal, lead_s, first_frame, tuple(demand), ramp, bn, trucks,
@@ -165,8 +168,8 @@ US101 = Site(
     ramp_target_lane=6,
     off_lane=8,
     off_span_ft=(1300.0, 1760.0),
-    exit_share=0.07,
-    ramp_exit_share=0.6,
+    exit_share=0.1,
+    ramp_exit_share=0.65,
     entry_lane_shares=(0.21, 0.21, 0.2, 0.19, 0.19),
     heading_deg=-38.0,
     origin_ft=(6451137.641, 1873344.962),
@@ -175,9 +178,9 @@ US101 = Site(
         # then breaks down at ~750-810 s (facts §2.2 "Regime").
         _period("us-101", 0, _pdt(2005, 6, 15, 7, 50), 20.3, 12, (2.44, 2.36, 2.01), 0.2,
                 ((0, 19.0, 1.0), (540, 18.0, 1.0), (660, 13.0, 1.2), (780, 9.0, 1.35), (900, 8.0, 1.35)), 0.035,
-                0.74, 21.0),
+                0.82, 21.0),
         _period("us-101", 1, _pdt(2005, 6, 15, 8, 5), 57.0, 30, (2.25, 2.2, 2.2), 0.17,
-                ((0, 14.0, 1.25), (900, 14.0, 1.25)), 0.035, 0.74, 24.0),
+                ((0, 14.0, 1.25), (900, 14.0, 1.25)), 0.035, 0.8, 24.0),
         _period("us-101", 2, _pdt(2005, 6, 15, 8, 20), 40.0, 25, (2.2, 2.2, 2.2), 0.17,
                 ((0, 14.0, 1.3), (900, 14.0, 1.3)), 0.035, 0.76, 24.0),
     ),
@@ -212,11 +215,11 @@ I80 = Site(
     periods=(
         # p1 (16:00) is the transition, p2-p3 (17:00-17:30) full stop-and-go congestion (facts §2.2).
         _period("i-80", 0, _pdt(2005, 4, 13, 16, 0), 63.9, 12, (2.3, 2.3, 2.3), 0.26,
-                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.047, 1.0, 24.0, (3.0, 240.0)),
+                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.047, 0.9, 24.0, (3.0, 240.0)),
         _period("i-80", 1, _pdt(2005, 4, 13, 17, 0), 30.4, 27, (2.2, 2.2, 2.2), 0.3,
-                ((0, 9.5, 1.0), (900, 9.0, 1.0)), 0.038, 1.05, 24.0, (6.5, 200.0)),
+                ((0, 10.5, 1.0), (900, 10.0, 1.0)), 0.038, 1.05, 24.0, (8.5, 200.0, 10.5)),
         _period("i-80", 2, _pdt(2005, 4, 13, 17, 15), 45.0, 1813, (2.2, 2.2, 2.2), 0.3,
-                ((0, 8.5, 1.0), (900, 8.0, 1.0)), 0.027, 1.1, 24.0, (6.5, 200.0)),
+                ((0, 10.0, 1.0), (900, 9.5, 1.0)), 0.027, 1.1, 24.0, (8.0, 200.0, 10.0)),
     ),
     hov_lane=1,
 )

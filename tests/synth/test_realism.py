@@ -101,6 +101,26 @@ def test_measurement_error_statistics(frames):
         assert realism.overlap_share(frames[site]) < 0.01
 
 
+def test_measurement_errors_spare_the_short_displacements():
+    # The constant-velocity baseline extrapolates the last 0.2-s displacement of Local_X/Local_Y (CS-LSTM protocol),
+    # so the error model must leave it nearly intact for the published CV RMSE (0.73 m at 1 s) to be reachable:
+    # its RMS error over 2 frames stays below 0.5 ft (synth 2.0's model gave ~0.9 ft and a CV RMSE of 1.58 m).
+    # The rows are the same traffic with and without errors (one simulation, errors added when writing).
+    job = [("us-101", 1, period_seed(0, "us-101", 1))]
+    exact = simulate_periods(job, 1.0, noise_ft=0.0)[0]
+    noisy = simulate_periods(job, 1.0)[0]
+    assert exact.select("vehicle_id", "frame_id").equals(noisy.select("vehicle_id", "frame_id"))
+
+    def disp(df):
+        d = df.select(pl.col("local_x").diff(2).over("vehicle_id"), pl.col("local_y").diff(2).over("vehicle_id"))
+        return d.to_numpy()
+
+    err = disp(noisy) - disp(exact)
+    err = err[np.isfinite(err).all(axis=1)]
+    rms = float(np.sqrt((err**2).sum(axis=1).mean()))
+    assert 0.05 < rms < 0.5, rms
+
+
 def test_vehicles_on_the_section_at_the_start_are_recorded(frames):
     for site, df in frames.items():
         f0 = df["frame_id"].min()
