@@ -87,24 +87,33 @@ def etl(
     ),
 ) -> None:
     """Run the ngsim-etl flow in-process: ingest, stages, validated Parquet splits."""
-    from pipelines.ingest import IngestError, list_raw_files
+    from pipelines.orchestration.launch import launch_early, stop_process
 
+    # the local Prefect server (if one is needed) starts now, while Prefect and the pipeline are imported;
+    # a missing raw folder is told before any of that
+    launched = launch_early(warehouse) if raw.is_dir() else None
     try:
-        list_raw_files(raw)  # a missing raw folder is told before Prefect is imported and a server started
-    except IngestError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
-    from pipelines.orchestration.common import EXPECTED_ERRORS
-    from pipelines.orchestration.etl_flow import print_report, run_etl_flow
-    from pipelines.orchestration.server import prefect_api
+        from pipelines.ingest import IngestError, list_raw_files
 
-    try:
-        with prefect_api(warehouse, say=lambda line: typer.echo(line, err=True)):
-            out = run_etl_flow(raw, warehouse, max_reject_fraction, dask_address, allow_partial=allow_partial,
-                               strict=strict)
-    except EXPECTED_ERRORS as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+        try:
+            list_raw_files(raw)
+        except IngestError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1)
+        from pipelines.orchestration.common import EXPECTED_ERRORS
+        from pipelines.orchestration.etl_flow import print_report, run_etl_flow
+        from pipelines.orchestration.server import prefect_api
+
+        try:
+            with prefect_api(warehouse, say=lambda line: typer.echo(line, err=True), launched=launched):
+                out = run_etl_flow(raw, warehouse, max_reject_fraction, dask_address, allow_partial=allow_partial,
+                                   strict=strict)
+        except EXPECTED_ERRORS as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1)
+    finally:
+        if launched is not None:
+            stop_process(launched.proc)  # already stopped unless the run ended before prefect_api took it
     print_report(out, warehouse)
 
 

@@ -14,6 +14,7 @@ by Prefect's cache, so a deleted warehouse is rebuilt.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.context import FlowRunContext
 from prefect.futures import PrefectFuture
 from prefect.states import Completed, State
-from prefect.task_runners import ProcessPoolTaskRunner
+from prefect.task_runners import ThreadPoolTaskRunner
 from rich.console import Console
 from rich.markdown import Markdown
 
@@ -37,7 +38,7 @@ from pipelines.etl import (
     stage_step,
 )
 from pipelines.ingest import ParsedFile, load_parsed, parse_file
-from pipelines.orchestration.common import IO_RETRIES, exit_with_flow_process, quiet_expected_tracebacks
+from pipelines.orchestration.common import IO_RETRIES, quiet_expected_tracebacks
 from pipelines.report import StageReport, markdown_table
 from pipelines.stages import STAGES
 
@@ -108,6 +109,15 @@ def publish_splits(db_path: Path, warehouse_dir: Path, config: EtlConfig, key: s
     return _report_step(publish_step(db_path, warehouse_dir, config, key))
 
 
+def _edge(state: State) -> State:
+    """``state`` for the next task's ``wait_for``, its result replaced by ``True``. Prefect draws an edge from
+    every task that returned a value found inside a ``wait_for`` state's result (it links the values one level
+    inside each result to its task); the parse tasks run on threads, so their values (file names, counts) are
+    the very objects inside the load task's reports, and every later step would wait for the parse tasks too.
+    A bool is never linked; Prefect still reads the state (final, completed) and the task run it names."""
+    return state.model_copy(update={"data": True})
+
+
 class PrefectRunner(Runner):
     """Runs each step of :func:`pipelines.etl.run_sequence` as a Prefect task that waits for the previous one."""
 
@@ -118,7 +128,7 @@ class PrefectRunner(Runner):
         name = name or t.name  # the task run carries the step's name, not an auto-numbered one
         t = t.with_options(name=name, task_run_name=name)
         state = t(*args, wait_for=self.previous, return_state=True)
-        self.previous = [state]
+        self.previous = [_edge(state)]
         return state.result()
 
     def _parse_all(self, files: list[Path], work_dir: Path, config: EtlConfig) -> list[PrefectFuture]:
@@ -151,7 +161,12 @@ def report_markdown(result: EtlResult, title: str = "ngsim-etl stage report") ->
             f"Skipped as unchanged (same input file hashes and code): {skipped}\n")
 
 
-@flow(name="ngsim-etl", task_runner=ProcessPoolTaskRunner(initializer=exit_with_flow_process), log_prints=True)
+PARSE_THREADS = os.cpu_count() or 1
+"""Raw files parsed at once, one per core, on threads of the flow process (Polars, numpy and hashlib release
+the GIL): a process pool's workers each import Prefect and the pipeline first, 8-24 s on 2 cores."""
+
+
+@flow(name="ngsim-etl", task_runner=ThreadPoolTaskRunner(max_workers=PARSE_THREADS), log_prints=True)
 def ngsim_etl(
     raw_dir: str = DEFAULT_RAW,
     warehouse_dir: str = DEFAULT_WAREHOUSE,

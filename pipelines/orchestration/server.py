@@ -4,7 +4,9 @@ The user's Prefect configuration comes first: ``PREFECT_API_URL`` in the environ
 profile (``prefect config set``, ``prefect cloud login``), read by Prefect's own settings loader. Only when none
 is configured does a command look for the server of a running ``ngsim serve`` for the same warehouse, and
 failing that start a local server (127.0.0.1, a free port, SQLite under ``<warehouse>/.prefect``), saying so
-while it starts, and stop it on exit. Not Prefect's ephemeral mode: its task-runner worker processes would each
+while it starts, and stop it on exit. `ngsim etl` launches that server before it imports Prefect
+(:mod:`pipelines.orchestration.launch`) and hands it to :func:`prefect_api`, which uses it only when neither
+of the above is configured and stops it otherwise. Not Prefect's ephemeral mode: its task-runner worker processes would each
 start one more temporary server.
 
 A server that is slow to start is waited for, not given up on: the health check is retried with a growing
@@ -16,14 +18,9 @@ minutes under heavy load).
 
 from __future__ import annotations
 
-import ctypes
 import os
-import signal
-import socket
 import subprocess
-import sys
 import time
-import urllib.request
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -33,10 +30,18 @@ from prefect.logging.handlers import APILogWorker
 from prefect.context import refresh_global_settings_context
 from prefect.settings import Settings
 
+from pipelines.orchestration.launch import (  # SERVE_URL_FILE and free_port: also used from here (serve, tests)
+    SERVE_URL_FILE,
+    LocalServer,
+    api_healthy,
+    free_port,
+    launch,
+    local_home,
+    serve_url,
+    stop_process,
+)
 from schemas.warehouse import WarehouseError
 
-SERVE_URL_FILE = "ngsim-serve.url"
-"""Written into ``<warehouse>/.prefect`` by `ngsim serve` while its local server runs, so `ngsim etl` uses it."""
 START_TIMEOUT_ENV = "NGSIM_PREFECT_START_TIMEOUT_S"
 START_TIMEOUT_S = 600.0
 """How long a starting local server is waited for (override: NGSIM_PREFECT_START_TIMEOUT_S)."""
@@ -47,22 +52,9 @@ NGSIM_PREFECT_CONNECT_TIMEOUT_S)."""
 PROGRESS_EVERY_S = 15.0
 
 
-def local_home(warehouse_dir: Path) -> Path:
-    """Where a warehouse-local server keeps its SQLite database and log."""
-    return Path(warehouse_dir).resolve() / ".prefect"
-
-
 def configured_api_url() -> str | None:
     """PREFECT_API_URL from the environment or the active Prefect profile (None when neither sets one)."""
     return Settings().api.url or None
-
-
-def api_healthy(url: str, timeout: float = 3.0) -> bool:
-    try:
-        with urllib.request.urlopen(url.rstrip("/") + "/health", timeout=timeout) as r:
-            return r.status == 200
-    except Exception:  # noqa: BLE001 - any failure means "not answering yet"
-        return False
 
 
 def wait_healthy(url: str, limit_s: float, what: str, say: Callable[[str], None],
@@ -98,38 +90,15 @@ def _seconds(env: str, default: float) -> float:
     return value
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _die_with_parent() -> None:
-    """In the child: receive SIGTERM if the parent dies, even by SIGKILL (Linux prctl)."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-def start_server(home: Path, say: Callable[[str], None], port: int | None = None) -> tuple[subprocess.Popen, str]:
-    """Starts `prefect server start` on 127.0.0.1 with its SQLite database in ``home``; waits until healthy."""
-    port = port or free_port()
-    url = f"http://127.0.0.1:{port}/api"
-    home.mkdir(parents=True, exist_ok=True)
-    log_path = home / "server.log"
-    env = dict(os.environ, PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false")
-    env.pop("PREFECT_API_URL", None)
-    env.pop("PREFECT_PROFILE", None)
-    prefect_bin = Path(sys.executable).with_name("prefect")
-    cmd = [str(prefect_bin) if prefect_bin.exists() else "prefect", "server", "start",
-           "--host", "127.0.0.1", "--port", str(port)]
+def start_server(home: Path, say: Callable[[str], None], port: int | None = None,
+                 launched: LocalServer | None = None) -> tuple[subprocess.Popen, str]:
+    """Starts `prefect server start` on 127.0.0.1 with its SQLite database in ``home`` (or adopts ``launched``,
+    one started already by :func:`pipelines.orchestration.launch.launch`); waits until it is healthy."""
+    server = launched or launch(home, port)
     limit = _seconds(START_TIMEOUT_ENV, START_TIMEOUT_S)
-    say(f"starting a local Prefect server on {url} (SQLite in {home}, log {log_path}); "
+    say(f"starting a local Prefect server on {server.url} (SQLite in {server.home}, log {server.log_path}); "
         f"waiting up to {limit:.0f} s for it to answer ...")
-    with open(log_path, "ab") as log:
-        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True, preexec_fn=_die_with_parent)
+    proc, log_path = server.proc, server.log_path
 
     def exited() -> str | None:
         if proc.poll() is None:
@@ -137,9 +106,8 @@ def start_server(home: Path, say: Callable[[str], None], port: int | None = None
         tail = log_path.read_text(errors="replace")[-2000:]
         return f"the local Prefect server exited with code {proc.returncode}; its log ({log_path}) ends with:\n{tail}"
 
-    t0 = time.monotonic()
     try:
-        wait_healthy(url, limit, "the local Prefect server", say, exited)
+        wait_healthy(server.url, limit, "the local Prefect server", say, exited)
     except WarehouseError as exc:
         stop_process(proc)
         raise WarehouseError(f"{exc}\n(server log: {log_path}; on a loaded machine allow more time with "
@@ -147,26 +115,8 @@ def start_server(home: Path, say: Callable[[str], None], port: int | None = None
     except BaseException:
         stop_process(proc)
         raise
-    say(f"local Prefect server ready after {time.monotonic() - t0:.0f} s")
-    return proc, url
-
-
-def stop_process(proc: subprocess.Popen, grace_s: float = 20.0) -> None:
-    """SIGTERM to the child's process group, SIGKILL after ``grace_s``; reaps it."""
-    if proc.poll() is not None:
-        return
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-    except ProcessLookupError:
-        return
-    try:
-        proc.wait(grace_s)
-    except subprocess.TimeoutExpired:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        proc.wait()
+    say(f"local Prefect server ready after {time.monotonic() - server.launched_at:.0f} s")
+    return proc, server.url
 
 
 def require_api(url: str, say: Callable[[str], None]) -> None:
@@ -187,15 +137,6 @@ def require_api(url: str, say: Callable[[str], None]) -> None:
         ) from None
 
 
-def _serve_url(warehouse_dir: Path) -> str | None:
-    marker = local_home(warehouse_dir) / SERVE_URL_FILE
-    if marker.exists():
-        url = marker.read_text().strip()
-        if url and api_healthy(url, timeout=1.0):
-            return url
-    return None
-
-
 def _drain_prefect_workers() -> None:
     """Sends the logs and events still queued to the server before it stops (else they fail at exit)."""
     for worker in (APILogWorker, EventsWorker):
@@ -206,19 +147,25 @@ def _drain_prefect_workers() -> None:
 
 
 @contextmanager
-def prefect_api(warehouse_dir: Path, say: Callable[[str], None]) -> Iterator[str]:
+def prefect_api(warehouse_dir: Path, say: Callable[[str], None],
+                launched: LocalServer | None = None) -> Iterator[str]:
     """The Prefect API for a command that runs a flow in this process: the configured one, else a running
-    `ngsim serve`'s for this warehouse, else a local server started here and stopped on exit."""
+    `ngsim serve`'s for this warehouse, else a local server started here (or ``launched``, the one
+    :func:`pipelines.orchestration.launch.launch_early` started before Prefect was imported) and stopped on
+    exit. A launched server that is not used is stopped at once."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    url = configured_api_url()
-    if url:
-        require_api(url, say)
-        yield url
+    configured = configured_api_url()
+    url = configured or serve_url(warehouse_dir)
+    if url and launched is not None:
+        stop_process(launched.proc)
+        launched = None
+    if configured:
+        require_api(configured, say)
+        yield configured
         return
-    url = _serve_url(warehouse_dir)
     proc = None
     if url is None:
-        proc, url = start_server(local_home(warehouse_dir), say)
+        proc, url = start_server(local_home(warehouse_dir), say, launched=launched)
     use_api(url)
     try:
         yield url

@@ -1,0 +1,125 @@
+"""The warehouse-local Prefect server's process, started before Prefect is imported.
+
+A Prefect server takes most of a small run's time to come up (its own imports, then the SQLite migrations of
+a fresh database). ``ngsim etl`` therefore launches it first, with nothing but the standard library loaded, and
+imports Prefect and the pipeline while it starts: on 2 cores both proceed at once. Whether that server is
+used is decided afterwards by :func:`pipelines.orchestration.server.prefect_api`, from Prefect's own settings
+(the user's ``PREFECT_API_URL`` or profile first); a launched server that is not used is stopped there.
+This module imports nothing from Prefect, so that the launch costs no import time.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+SERVE_URL_FILE = "ngsim-serve.url"
+"""Written into ``<warehouse>/.prefect`` by `ngsim serve` while its local server runs, so `ngsim etl` uses it."""
+
+
+@dataclass
+class LocalServer:
+    """A `prefect server start` process launched on 127.0.0.1, not yet known to answer."""
+
+    proc: subprocess.Popen
+    url: str
+    """Its API URL (``http://127.0.0.1:<port>/api``)."""
+    home: Path
+    """Its PREFECT_HOME: the SQLite database and ``server.log``."""
+    launched_at: float
+    """``time.monotonic()`` at launch."""
+
+    @property
+    def log_path(self) -> Path:
+        return self.home / "server.log"
+
+
+def local_home(warehouse_dir: Path) -> Path:
+    """Where a warehouse-local server keeps its SQLite database and log."""
+    return Path(warehouse_dir).resolve() / ".prefect"
+
+
+def api_healthy(url: str, timeout: float = 3.0) -> bool:
+    try:
+        with urllib.request.urlopen(url.rstrip("/") + "/health", timeout=timeout) as r:
+            return r.status == 200
+    except Exception:  # noqa: BLE001 - any failure means "not answering yet"
+        return False
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _die_with_parent() -> None:
+    """In the child: receive SIGTERM if the parent dies, even by SIGKILL (Linux prctl)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def launch(home: Path, port: int | None = None) -> LocalServer:
+    """Starts `prefect server start` on 127.0.0.1 (a free port unless ``port``) with its SQLite database and
+    log in ``home``; returns at once. The server ignores the caller's PREFECT_API_URL and profile: it is a
+    server, not a client."""
+    port = port or free_port()
+    home = Path(home)
+    home.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    env.pop("PREFECT_API_URL", None)
+    env.pop("PREFECT_PROFILE", None)
+    prefect_bin = Path(sys.executable).with_name("prefect")
+    cmd = [str(prefect_bin) if prefect_bin.exists() else "prefect", "server", "start",
+           "--host", "127.0.0.1", "--port", str(port)]
+    with open(home / "server.log", "ab") as log:
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, preexec_fn=_die_with_parent)
+    return LocalServer(proc, f"http://127.0.0.1:{port}/api", home, time.monotonic())
+
+
+def serve_url(warehouse_dir: Path) -> str | None:
+    """The API URL of a running `ngsim serve` for this warehouse, if one answers."""
+    marker = local_home(warehouse_dir) / SERVE_URL_FILE
+    if marker.exists():
+        url = marker.read_text().strip()
+        if url and api_healthy(url, timeout=1.0):
+            return url
+    return None
+
+
+def launch_early(warehouse_dir: Path) -> LocalServer | None:
+    """The local server for a command on ``warehouse_dir``, launched before Prefect is imported; None when
+    PREFECT_API_URL is in the environment or an `ngsim serve` for this warehouse answers (the profile is read
+    later, with Prefect's settings, and may still stop it)."""
+    if os.environ.get("PREFECT_API_URL") or serve_url(warehouse_dir):
+        return None
+    return launch(local_home(warehouse_dir))
+
+
+def stop_process(proc: subprocess.Popen, grace_s: float = 20.0) -> None:
+    """SIGTERM to the child's process group, SIGKILL after ``grace_s``; reaps it."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()

@@ -1,0 +1,71 @@
+"""pipelines.orchestration.launch: ngsim etl launches its local server before Prefect is imported, and the
+user's Prefect configuration still decides: a launched server that is not used is stopped."""
+
+from __future__ import annotations
+
+import subprocess
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import pytest
+
+from pipelines.orchestration import launch, server
+from schemas.warehouse import WarehouseError
+
+
+@pytest.fixture
+def healthy_api():
+    """An HTTP server whose /api/health answers 200."""
+
+    class Health(BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 - the http.server API
+            self.send_response(200 if self.path == "/api/health" else 404)
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), Health)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    yield f"http://127.0.0.1:{httpd.server_address[1]}/api"
+    httpd.shutdown()
+
+
+def stand_in(tmp_path) -> launch.LocalServer:
+    """A launched 'server' that never answers (a sleeping process in its own session, as launch makes it)."""
+    proc = subprocess.Popen(["sleep", "60"], start_new_session=True)
+    return launch.LocalServer(proc, f"http://127.0.0.1:{launch.free_port()}/api", tmp_path, time.monotonic())
+
+
+def test_nothing_is_launched_when_the_environment_names_an_api(tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:4299/api")
+    assert launch.launch_early(tmp_path / "wh") is None
+    assert not (tmp_path / "wh").exists()
+
+
+def test_the_profile_api_wins_and_the_launched_server_is_stopped(tmp_path, monkeypatch, healthy_api):
+    (tmp_path / "profiles.toml").write_text(f'active = "mine"\n\n[profiles.mine]\nPREFECT_API_URL = "{healthy_api}"\n')
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path))
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    monkeypatch.delenv("PREFECT_PROFILE", raising=False)
+    monkeypatch.delenv("PREFECT_PROFILES_PATH", raising=False)
+    launched = stand_in(tmp_path)
+    try:
+        with server.prefect_api(tmp_path / "wh", lambda line: None, launched=launched) as url:
+            assert url == healthy_api
+            assert launched.proc.poll() is not None, "the unused launched server still runs"
+    finally:
+        launch.stop_process(launched.proc)
+
+
+def test_a_launched_server_that_dies_is_named_with_its_log(tmp_path, monkeypatch):
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path))
+    (tmp_path / "server.log").write_text("boom: the port is taken\n")
+    proc = subprocess.Popen(["false"], start_new_session=True)
+    dead = launch.LocalServer(proc, f"http://127.0.0.1:{launch.free_port()}/api", tmp_path, time.monotonic())
+    said: list[str] = []
+    with pytest.raises(WarehouseError, match=r"exited with code 1; its log .* ends with:\nboom"):
+        server.start_server(tmp_path, said.append, launched=dead)
+    assert said[0].startswith(f"starting a local Prefect server on {dead.url}")
