@@ -7,7 +7,7 @@ Each phase runs in its own child process, and its peak RSS is that child's ru_ma
 1. synth: `pipelines.synth.write_dataset` writes the six files (skipped when --keep DIR already holds them);
 2. copy: the baseline, a plain DuckDB CSV -> Parquet copy of the same files (typed columns for the CSV layouts;
    one VARCHAR per line for the whitespace .txt, which DuckDB's CSV reader cannot split);
-3. ingest: the ETL's ingest step (`pipelines.etl.ingest_step`, files parsed in threads) into a fresh DuckDB file.
+3. ingest: the ETL's ingest step (`pipelines.etl.ingest_step`) into a fresh DuckDB file.
 Prints rows/s, seconds and peak RSS per phase, and ingest time over the baseline's.
 """
 
@@ -73,19 +73,12 @@ def _phase_copy(raw: Path, fmt: str, work: Path) -> dict:
 
 
 def _phase_ingest(raw: Path, work: Path) -> dict:
-    from concurrent.futures import ThreadPoolExecutor
-
     from pipelines.config import EtlConfig
     from pipelines.etl import ingest_step
-    from pipelines.ingest import parse_file
-
-    def parse_all(files, work_dir, config):  # one thread per file and core, as the flow's parse tasks run
-        with ThreadPoolExecutor(max_workers=min(len(files), os.cpu_count() or 1)) as pool:
-            return list(pool.map(lambda f: parse_file(f, work_dir, config), files))
 
     db = work / "bench.duckdb"
     t0 = time.perf_counter()
-    step = ingest_step(raw, db, EtlConfig(), key="bench", parse_all=parse_all)
+    step = ingest_step(raw, db, EtlConfig(), key="bench")
     reports = [r for r in step.reports if r.stage.startswith("ingest:")]
     seconds = time.perf_counter() - t0
     return {"rows": sum(r.rows_out for r in reports), "seconds": seconds,

@@ -22,10 +22,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import duckdb
-
 from pipelines.layouts import IngestError
 from pipelines.report import StageReport
+from pipelines.stages.common import connect
 
 REUSE_GAP_FRAMES = 100
 """A vehicle absent for more than this many frames (10 s) and back under the same id is another vehicle."""
@@ -56,7 +55,7 @@ QUERIES: dict[str, str] = {
                    frame_id - lag(frame_id) over (partition by dataset_id, vehicle_id order by frame_id) as step
             from raw.trajectories)
         select source_file, line_number from steps where step between 2 and {REUSE_GAP_FRAMES}""",
-    "overlapping vehicles (same frame and lane)": f"""
+    "overlapping vehicles (same frame and lane)": """
         with ahead as (
             select source_file, line_number, vehicle_id, local_y,
                    lead(vehicle_id) over w as next_id,
@@ -108,9 +107,7 @@ class AuditResult:
 def audit_database(db_path: Path, examples: int = EXAMPLES) -> AuditResult:
     """Counts each kind of suspicious raw data in raw.trajectories of ``db_path`` (read only)."""
     t0 = time.perf_counter()
-    con = duckdb.connect(str(db_path), read_only=True)
-    try:
-        con.execute("set enable_progress_bar = false")
+    with connect(db_path, read_only=True) as con:
         rows = con.sql("select count(*) from raw.trajectories").fetchall()[0][0]
         findings = []
         for kind, query in QUERIES.items():
@@ -118,8 +115,6 @@ def audit_database(db_path: Path, examples: int = EXAMPLES) -> AuditResult:
                             ).fetchall()
             count = first[0][0] if first else 0
             findings.append(Finding(kind, int(count), [f"{f}:{line}" for _, f, line in first]))
-    finally:
-        con.close()
     return AuditResult(int(rows), findings, time.perf_counter() - t0)
 
 

@@ -26,8 +26,8 @@ import duckdb
 
 from pipelines import audit, integrity
 from pipelines.config import EtlConfig
-from pipelines.integrity import INTEGRITY_SQL
-from pipelines.ingest import RAW_SQL, ParsedFile, file_sha256, list_raw_files, load_parsed, parse_file, plan_ingest
+from pipelines.integrity import DATA_VERSION_CHARS, INTEGRITY_SQL, META_TABLE, PUBLISH
+from pipelines.ingest import RAW_SQL, ParsedFile, file_sha256, list_raw_files, load_parsed, parse_files, plan_ingest
 from pipelines.memory import tune_process_memory
 from pipelines.publish import PUBLISH_SQL, publish_outputs
 from pipelines.report import StageReport
@@ -36,11 +36,8 @@ from pipelines.stages.common import connect, sql_text
 from pipelines.versions import REPO_ROOT, code_files, code_hash
 from schemas.warehouse import Warehouse, WarehouseBusy, WarehouseError
 
-META_TABLE = "meta.step_keys"
 INGEST = "ingest"
-PUBLISH = "publish splits"
 INGEST_TABLES = ("raw.trajectories", "raw.rejects", "raw.ingest_log")
-DATA_VERSION_CHARS = 16
 
 
 class EtlBusy(WarehouseError):
@@ -104,17 +101,11 @@ def recorded_step(db_path: Path, name: str) -> tuple[str, list[StageReport]] | N
     """The key and reports recorded for step ``name`` in ``db_path``, if the file and its tables all exist."""
     if not db_path.exists():
         return None
-    con = duckdb.connect(str(db_path), read_only=True)
-    try:
-        have = {
-            f"{s}.{t}"
-            for s, t in con.sql("select schema_name, table_name from duckdb_tables()").fetchall()
-        }
+    with connect(db_path, read_only=True) as con:
+        have = {f"{s}.{t}" for s, t in con.sql("select schema_name, table_name from duckdb_tables()").fetchall()}
         if META_TABLE not in have:
             return None
         rows = con.execute(f"select key, tables, reports from {META_TABLE} where step = ?", [name]).fetchall()
-    finally:
-        con.close()
     if not rows:
         return None
     key, tables, reports = rows[0]
@@ -142,7 +133,7 @@ def cached_reports(db_path: Path, name: str, key: str) -> list[StageReport] | No
 
 # -- the steps -------------------------------------------------------------------------------------------
 def plain_parse_all(files: list[Path], work_dir: Path, config: EtlConfig) -> list[ParsedFile]:
-    return [parse_file(f, work_dir, config) for f in files]
+    return parse_files(files, work_dir, config)  # one file per core at a time, on threads
 
 
 def ingest_step(raw_dir: Path, db_path: Path, config: EtlConfig, key: str, parse_all=plain_parse_all,

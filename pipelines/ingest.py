@@ -19,9 +19,10 @@ ingest sequence). The tables' DDL is ``sql/raw/<table>.sql``.
 from __future__ import annotations
 
 import hashlib
+import os
 import stat
 import time
-from contextlib import closing
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
@@ -36,14 +37,13 @@ from pipelines.layouts import (
     IngestError,
     Layout,
     check_bounds,
-    connect,
     detect_layout,
     parse_lines,
     read_clean,
     read_lines,
 )
 from pipelines.report import StageReport
-from pipelines.stages.common import sql_text
+from pipelines.stages.common import connect, sql_text
 from pipelines.versions import code_files, code_hash
 from schemas.raw import (
     DATASETS,
@@ -51,7 +51,6 @@ from schemas.raw import (
     INGEST_LOG_COLUMNS,
     RAW_COLUMNS,
     REJECT_COLUMNS,
-    SOURCE_COLUMNS,
     IngestLog,
     RawReject,
     RawTrajectory,
@@ -65,6 +64,7 @@ __all__ = [
     "list_raw_files",
     "load_parsed",
     "parse_file",
+    "parse_files",
     "plan_ingest",
 ]
 
@@ -132,12 +132,31 @@ class IngestPlan:
 
 
 # -- files ---------------------------------------------------------------------------------------------------
+_DIGESTS: dict[tuple, str] = {}
+"""sha256 of the raw files hashed by this process, by :func:`_stat_key`: a run lists the folder (its step
+keys), plans the ingest and parses each file, and hashes each file once for all three."""
+
+
+def _stat_key(path: Path) -> tuple:
+    """What identifies one version of a file's content: its inode, size, mtime and ctime (ns). Any write
+    changes the ctime, which no user command sets back."""
+    st = os.stat(path)
+    return (str(Path(path).resolve()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
 def file_sha256(path: Path) -> str:
+    """The file's sha256; hashed once per process for each version of its content (:data:`_DIGESTS`)."""
+    key = _stat_key(path)
+    if key in _DIGESTS:
+        return _DIGESTS[key]
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         while chunk := fh.read(1 << 22):
             h.update(chunk)
-    return h.hexdigest()
+    digest = h.hexdigest()
+    if _stat_key(path) == key:  # unchanged while it was read
+        _DIGESTS[key] = digest
+    return digest
 
 
 def list_raw_files(raw_dir: Path) -> list[Path]:
@@ -322,10 +341,13 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
     name = path.name
     require_readable_file(path)
     try:
+        before = _stat_key(path)
         data = path.read_bytes()
+        unchanged = _stat_key(path) == before
     except OSError as exc:
         raise IngestError(f"{path}: cannot be read ({exc.strerror or exc})") from None
-    sha = hashlib.sha256(data).hexdigest()
+    # the sha256 of these very bytes: the one this process computed for the same file version, else hashed now
+    sha = (_DIGESTS.get(before) if unchanged else None) or hashlib.sha256(data).hexdigest()
     if not data or data.isspace():  # isspace stops at the first byte that is not blank
         raise IngestError(f"{name}: the file is empty ({len(data)} bytes); expected NGSIM trajectory rows")
     layout: Layout = detect_layout(name, data[:HEAD_BYTES])
@@ -398,6 +420,19 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
     )
 
 
+
+def parse_files(files: list[Path], work_dir: Path, config: EtlConfig = EtlConfig(),
+                workers: int | None = None) -> list[ParsedFile]:
+    """:func:`parse_file` of every file, in order, ``workers`` at a time (default: one per core). Threads, not
+    processes: Polars, numpy, hashlib and file reads release the GIL, and threads need no spawn (Polars' pool
+    does not survive a fork) nor a __main__ guard in the caller."""
+    workers = min(len(files), os.cpu_count() or 1) if workers is None else workers
+    if workers <= 1:
+        return [parse_file(p, work_dir, config) for p in files]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(lambda p: parse_file(p, work_dir, config), files))
+
+
 # -- load (the single writer) --------------------------------------------------------------------------------
 _TABLES = {"raw.trajectories": RAW_COLUMNS, "raw.rejects": REJECT_COLUMNS, "raw.ingest_log": INGEST_LOG_COLUMNS}
 """The raw tables and their column contract (schemas.raw); the DDL of each is ``sql/raw/<table>.sql``."""
@@ -433,7 +468,7 @@ def _read_log(db_path: Path) -> dict[str, dict]:
     its raw tables follow an older contract)."""
     if not Path(db_path).exists():
         return {}
-    with closing(connect(db_path)) as con:
+    with connect(db_path) as con:
         if any(_table_columns(con, t) != cols for t, cols in _TABLES.items()):
             return {}
         log = con.sql("select * from raw.ingest_log").pl()
@@ -485,7 +520,7 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
         _validate(RawReject, pl.scan_parquet(p.rejects_path), p.source_file, "raw.rejects")
 
     reports: list[StageReport] = []
-    with closing(connect(db_path)) as con:
+    with connect(db_path) as con:
         # raw rows are keyed by (source_file, line_number); letting DuckDB insert them in any order lets it
         # load the files with all its threads
         con.execute("set preserve_insertion_order = false")

@@ -27,11 +27,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import duckdb
+import typer
 
 from pipelines.ingest import file_sha256
 from pipelines.layouts import IngestError
 from pipelines.report import StageReport
-from pipelines.stages.common import sql_text
+from pipelines.stages.common import connect, sql_text, table_exists
 from schemas.raw import DATASETS
 from schemas.warehouse import SPLITS, Warehouse, WarehouseError
 
@@ -42,6 +43,13 @@ PROVENANCE_TABLE = "meta.provenance"
 INTEGRITY_SQL = ("meta/provenance",)
 """The DDL this module runs (``sql/meta/provenance.sql``); it versions the ingest step with this module."""
 UNCHECKED_SCHEMAS = ("meta",)
+META_TABLE = "meta.step_keys"
+"""Where the ETL records each completed step's key (pipelines.etl); the publish step's key starts with the
+data version of the splits published with this database."""
+PUBLISH = "publish splits"
+"""The name of the ETL's publish step."""
+DATA_VERSION_CHARS = 16
+"""A data version is the first this many hex digits of the publish step's key."""
 VERIFY_STAGE = "verify published warehouse"
 PUBLISHED_SAMPLES = {"train": 5_922_867, "val": 859_769, "test": 1_505_756}
 """Sample counts of the CS-LSTM preprocessing of the six FHWA US-101/I-80 files, as reported by the MIAT paper
@@ -117,14 +125,11 @@ def provenance(files: list[tuple[str, str, int]], sidecar: dict | None) -> dict:
 def record_provenance(db_path: Path, raw_dir: Path) -> dict:
     """Writes :data:`PROVENANCE_TABLE` into the build copy ``db_path`` from raw.ingest_log and the raw folder's
     sidecar; returns the block."""
-    con = duckdb.connect(str(db_path))
-    try:
+    with connect(db_path) as con:
         files = con.execute("select source_file, sha256, size_bytes from raw.ingest_log order by 1").fetchall()
         block = provenance(files, read_sidecar(raw_dir))
         con.execute(sql_text(INTEGRITY_SQL[0]))
         con.execute(f"insert into {PROVENANCE_TABLE} values (?)", [json.dumps(block, sort_keys=True)])
-    finally:
-        con.close()
     return block
 
 
@@ -154,8 +159,6 @@ class CheckReport:
     problems: list[str] = field(default_factory=list)
     checked: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
-    database_damaged: bool = False
-    splits_damaged: bool = False
     benchmark: list[str] = field(default_factory=list)
     """How a real warehouse's sample counts differ from :data:`PUBLISHED_SAMPLES` (empty = they match or were
     not compared; :attr:`notes` says which)."""
@@ -247,17 +250,14 @@ def verify_warehouse(warehouse_dir: Path) -> CheckReport:
     report = CheckReport(wh.root)
     if not wh.root.is_dir():
         report.problems.append(f"warehouse folder {wh.root} does not exist; run `ngsim etl --warehouse {wh.root}`")
-        report.database_damaged = report.splits_damaged = True
         return report
     manifest, why = published_manifest(wh)
     if manifest is None:
         report.problems.append(why)
-        report.splits_damaged = True
     else:
         folder = wh.current_splits()
         problems = verify_splits(folder, manifest)
         report.problems += problems
-        report.splits_damaged = bool(problems)
         if "checksums" not in manifest:
             report.notes.append(f"{folder}/manifest.json records no checksums (written before they existed); "
                                 "only the files' presence and the database's opening were checked")
@@ -271,11 +271,14 @@ def verify_warehouse(warehouse_dir: Path) -> CheckReport:
         compare_published_counts(manifest, report)
     if not wh.db_path.exists():
         report.problems.append(f"{wh.db_path} is missing")
-        report.database_damaged = True
     else:
-        problems = database_problems(wh.db_path, manifest)
+        older = interrupted_publish(wh.db_path, manifest)
+        if older:
+            report.problems.append(
+                f"{wh.db_path} holds data version {older}, the published splits {manifest['data_version']}: a run "
+                f"was stopped while publishing; `ngsim etl --warehouse {wh.root}` finishes it")
+        problems = database_problems(wh.db_path, version_manifest(wh, older) if older else manifest)
         report.problems += problems
-        report.database_damaged = bool(problems)
         if manifest and "checksums" in manifest and not problems:
             report.checked.append(f"{len(manifest['checksums']['tables'])} tables of {wh.db_path.name} (content hash)")
     if wh.eval_db_path.exists():
@@ -325,17 +328,45 @@ def published_damage(wh: Warehouse) -> tuple[list[str], list[str]]:
         return [], []
     manifest, why = published_manifest(wh)
     splits = [why] if manifest is None else verify_splits(wh.current_splits(), manifest)
-    database = database_problems(wh.db_path, manifest) if wh.db_path.exists() else []
+    database = []
+    if wh.db_path.exists():
+        older = interrupted_publish(wh.db_path, manifest)  # not damage: this run finishes that publish
+        database = database_problems(wh.db_path, version_manifest(wh, older) if older else manifest)
     return database, splits
+
+
+def interrupted_publish(db_path: Path, manifest: dict | None) -> str | None:
+    """The data version ``db_path`` records when it differs from the published ``manifest``'s, else None.
+
+    A run stopped after ``splits/CURRENT`` switched to its new splits and before its ngsim.duckdb was renamed
+    into place leaves the new splits beside the previous, intact database; that database then records the
+    data version it was published with, not the manifest's. The next run builds from it and publishes again."""
+    if not isinstance(manifest, dict) or "data_version" not in manifest:
+        return None
+    try:
+        with connect(db_path, read_only=True) as con:
+            if not table_exists(con, META_TABLE):
+                return None
+            rows = con.execute(f"select key from {META_TABLE} where step = ?", [PUBLISH]).fetchall()
+    except duckdb.Error:
+        return None  # an unreadable file: database_problems names it
+    version = rows[0][0][:DATA_VERSION_CHARS] if rows else None
+    return version if version and version != manifest["data_version"] else None
+
+
+def version_manifest(wh: Warehouse, version: str) -> dict | None:
+    """The manifest of split version ``version`` if it is still kept (the last two are), else None."""
+    try:
+        manifest = json.loads((wh.splits_root / version / "manifest.json").read_bytes())
+    except (OSError, ValueError):
+        return None
+    return manifest if isinstance(manifest, dict) else None
 
 
 def datasets_report(db_path: Path) -> StageReport:
     """The report row naming each dataset present in raw.trajectories of ``db_path`` with its rows."""
-    con = duckdb.connect(str(db_path), read_only=True)
-    try:
+    with connect(db_path, read_only=True) as con:
         present = datasets_present(con)
-    finally:
-        con.close()
     total = sum(d["rows"] for d in present)
     notes = {f"dataset {d['id']} ({d['location']} {d['period']}) rows": d["rows"] for d in present}
     missing = [ds for ds in DATASETS if ds not in {d["id"] for d in present}]
@@ -356,11 +387,8 @@ def check_datasets(db_path: Path, wh: Warehouse, allow_partial: bool) -> None:
     drops one the published warehouse has, unless ``allow_partial``."""
     if allow_partial:
         return
-    con = duckdb.connect(str(db_path), read_only=True)
-    try:
+    with connect(db_path, read_only=True) as con:
         present = {d["id"] for d in datasets_present(con)}
-    finally:
-        con.close()
     manifest, _ = published_manifest(wh)
     published = {d["id"] for d in (manifest or {}).get("datasets", []) if isinstance(d, dict) and "id" in d}
     dropped = sorted(published - present)
@@ -379,8 +407,6 @@ def check_command(warehouse: Path, require_published: bool = False) -> CheckRepo
     """`ngsim check --warehouse DIR [--require-published]`: prints what was verified, every problem, and how a
     real warehouse's sample counts differ from the published ones; exit 1 when there is a problem (and, with
     ``require_published``, when the counts differ or could not be compared)."""
-    import typer
-
     report = verify_warehouse(warehouse)
     for line in report.checked:
         typer.echo(f"ok: {line}")

@@ -14,7 +14,6 @@ typed row or at least one reject (file, line, column, value, reason); blank line
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import duckdb
 import numpy as np
 import polars as pl
 
+from pipelines.stages.common import connect
 from schemas.raw import DATAGOV_HEADER, FHWA_HEADER, FREEWAY_LOCATIONS, LAYOUTS, RANGES, SOURCE_COLUMNS
 
 
@@ -48,13 +48,6 @@ arterials, whose rows are skipped and counted. Any other value is a reject: a ga
 location to skip."""
 REPLACEMENT_CHAR = "\ufffd"  # what the lossy UTF-8 reader puts in place of an invalid byte
 LINE_PREVIEW = 300
-
-
-def connect(path: Path | str = ":memory:") -> duckdb.DuckDBPyConnection:
-    """A DuckDB connection without the progress bar (it would print into a flow's or a test's output)."""
-    con = duckdb.connect(str(path))
-    con.execute("set enable_progress_bar = false")
-    return con
 
 
 @dataclass(frozen=True)
@@ -170,7 +163,7 @@ def read_clean(data: bytes, path: Path, layout: Layout) -> pl.DataFrame | None:
         else:
             # DuckDB's reader handles the combined CSV's BOM, CRLF and quoted thousands separators. Integers are
             # read as DOUBLE because its INTEGER cast rounds "2.5" to 3; integrality is checked below.
-            with closing(connect()) as con:
+            with connect() as con:
                 df = con.sql(
                     "select * from read_csv($path, header = true, columns = $columns, delim = ',', quote = '\"', "
                     "thousands = ',', auto_detect = false, strict_mode = true, null_padding = false)",

@@ -17,19 +17,16 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 
+from numpy._core.multiarray import _set_madvise_hugepage  # numpy >= 2 (uv.lock pins it)
+
 M_TRIM_THRESHOLD = -1  # <malloc.h>: free memory at the heap top kept up to this many bytes
 M_MMAP_MAX = -4  # <malloc.h>: blocks that may be served by mmap at once; 0 = none, all from the heap
 
 
 def tune_process_memory() -> None:
-    """Turns off numpy's huge-page advice and makes glibc's malloc keep freed blocks for reuse. A no-op where
-    either is not available (another C library, a numpy without the switch)."""
-    try:
-        from numpy._core.multiarray import _set_madvise_hugepage
-    except ImportError:
-        pass
-    else:
-        _set_madvise_hugepage(False)
+    """Turns off numpy's huge-page advice and makes glibc's malloc keep freed blocks for reuse (the latter a
+    no-op under another C library)."""
+    _set_madvise_hugepage(False)
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         mallopt = libc.mallopt

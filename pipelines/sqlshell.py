@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import os
 import re
+import readline  # noqa: F401  (line editing and history for the prompt's input())
 import sys
 import time
 from dataclasses import dataclass, field
@@ -34,6 +35,9 @@ from pathlib import Path
 
 import duckdb
 import polars as pl
+import typer
+from rich.console import Console
+from rich.table import Table
 
 from schemas.warehouse import Warehouse, WarehouseError
 
@@ -256,8 +260,6 @@ To save a result: ngsim sql "SELECT ..." --out FILE --format csv|parquet|json"""
 
 
 def _print_result(console, res: QueryResult, elapsed: float) -> None:
-    from rich.table import Table
-
     for note in res.notes:
         console.print(f"[yellow]note:[/] {note}", highlight=False)
     if not res.columns:
@@ -367,10 +369,6 @@ def _save_one(console, insp: Inspector, sql: str, target: Path, fmt: str) -> boo
 
 
 def interactive(insp: Inspector, console, max_rows: int) -> None:
-    try:
-        import readline  # noqa: F401  (line editing and history for input())
-    except ImportError:
-        pass
     console.print(f"ngsim sql over {insp.wh.root}\n{HELP}", highlight=False)
     buffer: list[str] = []
     while True:
@@ -410,9 +408,6 @@ def sql_command(query: str | None, warehouse: Path, max_rows: int | None = None,
     is a terminal. On a terminal, ``table`` is box-drawn with a footer and rows are capped at
     :data:`TERMINAL_MAX_ROWS`; piped, stdout gets only the rows (plain text for ``table``), uncapped unless
     ``max_rows`` is given. ``fmt`` defaults to ``table`` on stdout and ``csv`` with ``out``."""
-    import typer
-    from rich.console import Console
-
     console = Console()
     errors = Console(stderr=True)
     terminal = stdout_is_terminal()

@@ -4,8 +4,7 @@ writing a table whole or not at all, and Pandera validation with errors that nam
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 
 import duckdb
@@ -27,14 +26,12 @@ def sql_text(name: str) -> str:
     return (SQL_DIR / f"{name}.sql").read_text()
 
 
-@contextmanager
-def connect(db_path: Path) -> Iterator[duckdb.DuckDBPyConnection]:
-    con = duckdb.connect(str(db_path))
-    con.execute("set enable_progress_bar = false")  # stage logs, not terminal bars
-    try:
-        yield con
-    finally:
-        con.close()
+def connect(db_path: Path | str = ":memory:", read_only: bool = False) -> duckdb.DuckDBPyConnection:
+    """The one way the ETL opens a DuckDB file: no progress bar (it would print into a flow's or a test's
+    output). Use it as ``with connect(path) as con:``; the connection closes when the block ends."""
+    con = duckdb.connect(str(db_path), read_only=read_only)
+    con.execute("set enable_progress_bar = false")
+    return con
 
 
 def count(con: duckdb.DuckDBPyConnection, table: str) -> int:

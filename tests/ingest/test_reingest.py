@@ -6,7 +6,6 @@ from __future__ import annotations
 import pytest
 
 from ingest.helpers import PEACHTREE, download_name, ingest, sample_rows, table, write_datagov, write_fhwa_csv, write_txt
-from pipelines import etl
 from pipelines.ingest import IngestError, file_sha256, load_parsed, parse_file
 
 
@@ -35,13 +34,12 @@ def test_unchanged_files_are_not_parsed_again(folder, monkeypatch):
     before = _state(db)
     unchanged = {p.name for p in raw.iterdir()}
     write_txt(raw / download_name(5), sample_rows(5, vehicles=2))  # a new file: the ingest step runs again
-    real_parse = etl.parse_file
 
     def parse_only_new(path, *a, **k):
         assert path.name not in unchanged, f"{path.name} is unchanged and was parsed again"
-        return real_parse(path, *a, **k)
+        return parse_file(path, *a, **k)
 
-    monkeypatch.setattr(etl, "parse_file", parse_only_new)
+    monkeypatch.setattr("pipelines.ingest.parse_file", parse_only_new)  # what ingest_step parses with
     again = {r.stage: r for r in ingest(raw, db)}
     rows, log = _state(db)
     assert [x for x in rows if x[0] in unchanged] == before[0]

@@ -6,17 +6,19 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import duckdb
 import pytest
 import typer
 
+import schemas.warehouse
 from pipelines.audit import SuspiciousData
 from pipelines.config import EtlConfig
 from pipelines.etl import run_sequence
 from pipelines.integrity import (
-    SIDECAR, VERIFY_STAGE, DatasetsMissing, check_command, provenance, read_sidecar, file_sha256,
-    verify_splits, verify_warehouse,
+    SIDECAR, VERIFY_STAGE, DatasetsMissing, check_command, provenance, published_damage, read_sidecar,
+    file_sha256, verify_splits, verify_warehouse,
 )
 from schemas.raw import DATASETS
 from schemas.warehouse import SPLITS, Warehouse
@@ -124,6 +126,45 @@ def test_check_names_the_damage_and_the_next_run_rebuilds_it(warehouse_copy, bui
         k: v for k, v in clean_tables.items() if k != volatile}
     again = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)  # and now every step is trusted again
     assert len(again.skipped) == len(again.steps)
+
+
+class Killed(BaseException):
+    """Stands for a kill -9 between the two renames of a publish."""
+
+
+@pytest.mark.slow
+def test_a_run_stopped_between_the_splits_switch_and_the_database_rename_is_finished_not_rebuilt(
+        warehouse_copy, sim_raw, monkeypatch, code_root, tmp_path):
+    wh = Warehouse(warehouse_copy)
+    old_version = wh.splits_manifest()["data_version"]
+    old_db = wh.db_path.read_bytes()
+    raw = Path(shutil.copytree(sim_raw, tmp_path / "raw"))  # new data: one vehicle fewer in one file
+    edited = raw / DATASETS[4][2]
+    lines = edited.read_text().splitlines(keepends=True)
+    last = max(int(line.split(None, 1)[0]) for line in lines)
+    edited.write_text("".join(line for line in lines if int(line.split(None, 1)[0]) != last))
+
+    def killed(path):
+        raise Killed
+
+    monkeypatch.setattr(schemas.warehouse, "checkpoint", killed)  # runs after CURRENT switched, before the rename
+    with pytest.raises(Killed):
+        run_sequence(raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    monkeypatch.undo()
+    new_version = wh.splits_manifest()["data_version"]
+    assert new_version != old_version and wh.db_path.read_bytes() == old_db  # the window: new splits, old tables
+
+    problems = verify_warehouse(warehouse_copy).problems
+    assert problems == [f"{wh.db_path} holds data version {old_version}, the published splits {new_version}: a run "
+                        f"was stopped while publishing; `ngsim etl --warehouse {wh.root}` finishes it"]
+    assert published_damage(wh) == ([], [])  # the database is sound against its own (kept) manifest
+
+    result = run_sequence(raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    assert VERIFY_STAGE not in [s.name for s in result.steps]  # not called damage, not rebuilt from scratch
+    reparsed = [r.stage for r in result.reports if r.stage.startswith("ingest:")
+                and "unchanged since the last ingest (not parsed again)" not in r.notes]
+    assert reparsed == [f"ingest:{edited.name}"]  # built on the previous database: only the new file is parsed
+    assert verify_warehouse(warehouse_copy).ok and wh.splits_manifest()["data_version"] == new_version
 
 
 @pytest.mark.slow

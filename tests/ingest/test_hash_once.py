@@ -1,0 +1,59 @@
+"""A raw file is hashed once per run: the step keys' listing, the ingest plan and the parse share one sha256
+per version of the file's content (pipelines.ingest.file_sha256), and a rewritten file is hashed again."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import types
+
+import pytest
+
+from pipelines import etl, ingest
+from tests.ingest.helpers import download_name, sample_rows, write_txt
+
+
+class CountingHashlib:
+    """Stands in for ``hashlib`` inside pipelines.ingest: counts the sha256 objects made."""
+
+    def __init__(self) -> None:
+        self.made = 0
+
+    def sha256(self, *args):
+        self.made += 1
+        return hashlib.sha256(*args)
+
+
+@pytest.fixture
+def counting(monkeypatch) -> CountingHashlib:
+    monkeypatch.setattr(ingest, "_DIGESTS", {})
+    counter = CountingHashlib()
+    monkeypatch.setattr(ingest, "hashlib", types.SimpleNamespace(sha256=counter.sha256))
+    return counter
+
+
+def test_listing_plan_and_parse_hash_each_file_once(tmp_path, counting):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for ds in (1, 4):
+        write_txt(raw / download_name(ds), sample_rows(ds))
+    digests = etl.input_digests(raw)  # the step keys
+    plan = ingest.plan_ingest(raw, tmp_path / "absent.duckdb")
+    parsed = ingest.parse_files(plan.to_parse, tmp_path / "work")
+    assert counting.made == 2
+    assert [[p.source_file, p.sha256] for p in parsed] == digests
+    assert all(sha == hashlib.sha256((raw / name).read_bytes()).hexdigest() for name, sha in digests)
+
+
+def test_a_rewritten_file_is_hashed_again_even_with_its_old_size_and_mtime(tmp_path, counting):
+    path = write_txt(tmp_path / download_name(1), sample_rows(1))
+    first = ingest.file_sha256(path)
+    st = os.stat(path)
+    changed = path.read_bytes().replace(b"40.250", b"41.250")  # one speed (ft/s), same width
+    assert len(changed) == st.st_size and changed != path.read_bytes()
+    path.write_bytes(changed)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))  # same size, same mtime: only the ctime tells
+    second = ingest.file_sha256(path)
+    assert second == hashlib.sha256(changed).hexdigest() != first
+    assert ingest.parse_file(path, tmp_path / "work").sha256 == second
+    assert counting.made == 2
