@@ -7,6 +7,16 @@ The six simulator files (``--minutes`` each, every n-th vehicle kept, n chosen f
 in all, as the ops tests' fixture) are written once (not timed). Each run is ``ngsim etl`` into a fresh warehouse, in a fresh PREFECT_HOME with no
 PREFECT_API_URL, so it starts (and stops) its own server. Printed: rows, wall seconds per run, the server's own
 start time as ngsim reports it, and the 1-minute load average before and after (the machine is shared).
+
+Last measured (2 cores, `flock /work/coord/timing.lock .venv/bin/python bench/etl_small.py --runs 2`, 62,391
+data lines):
+- 2026-12-16 18:10-18:15, before this session's changes (process-pool parse tasks, server started after the
+  imports), load 1.18: 40.3 s and 33.8 s wall, of which the server start 23 s and 18 s.
+- 2026-12-16 19:09-19:11, after (parse tasks on threads, server launched before the imports), at load 5.7
+  before / 11.0 after (other members' jobs), 66,973 lines (simulator 2.1): 58.8 s and 58.3 s, of which the server
+  start 43 s and 42 s. Not a quiet-machine figure. An untimed run at load 2.2-2.5 (thread runner only, 18:40)
+  took 30.3 s, server start 18 s; the parse tasks then ended 1.4 s after the flow began (24 s with the process
+  pool at load 5).
 """
 
 from __future__ import annotations

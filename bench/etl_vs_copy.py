@@ -4,14 +4,25 @@ DuckDB typed CSV -> Parquet copy of the same raw files, measured in the same run
     .venv/bin/python bench/etl_vs_copy.py [--minutes 15] [--seed 0] [--format fhwa-txt] [--raw DIR]
 
 Six simulator files of ``--minutes`` each (NGSIM files are 15 min) are generated once into ``--raw`` (not
-timed). Each measured step runs in its own child process so that its peak RSS is its own. Targets (task
-brief): ETL + export <= 4x the copy (aim 2x), under 10 minutes on 2 cores, peak RSS <= 8 GB.
+timed). Each measured step runs in its own child process so that its peak RSS is its own; the copy runs before
+and after the ETL and their mean is the baseline. Goal (issue 11): ETL + export <= 2x the copy, peak RSS <= 6 GB.
+The 1-minute load average is printed before and after (the machine is shared).
+
+Last measured (2 cores, `flock /work/coord/timing.lock .venv/bin/python bench/etl_vs_copy.py --minutes 15`,
+10,037,098 rows, 1,576 MB):
+- 2026-12-16 18:24, before this session's changes, load 0.22 before / 2.02 after: ETL 59.5 s + export 7.6 s
+  vs copy 20.5 s (19.5 / 21.6 s): ratio 3.27, peak RSS 3.07 GB.
+- 2026-12-16 19:11-19:17, after (parallel parse, each raw file hashed once, export deflated on 2 threads), at
+  load 11.1 before / 6.3 after (other members' jobs at nice 19): ETL 163.2 s + export 13.2 s vs copy 77.3 s
+  (78.2 / 76.4 s): ratio 2.28, peak RSS 2.83 GB. Load inflates the copy (DuckDB on both cores) more than the
+  ETL, so this ratio is not comparable with the quiet 3.27; the previous session's 2.57 was at load 12-14.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -100,6 +111,7 @@ def main() -> None:
 
     work = Path(tempfile.mkdtemp(prefix="etl-bench-", dir=REPO / "warehouse" if (REPO / "warehouse").is_dir() else None))
     try:
+        load_before = os.getloadavg()[0]
         # copy, ETL, copy again: the mean of the two copies brackets the ETL against other load on the machine
         copy1, copy1_wall, copy_rss = child(COPY_SCRIPT.format(repo=str(REPO), files=files,
                                                                out=str(work / "copy1.parquet"), fmt=args.format))
@@ -119,9 +131,9 @@ def main() -> None:
             print(f"    {stage:40s} {rows:>12,} {secs:>8.2f}")
         print("  .mat sizes (MB): " + ", ".join(f"{k} {v:,.1f}" for k, v in sorted(mats.items())))
         ratio = total / copy_s
-        print(f"RATIO (ETL + export) / copy = {ratio:.2f}  [target <= 4, aim 2]")
-        print(f"checks: ratio<=4 {'OK' if ratio <= 4 else 'FAIL'}; total<600s {'OK' if total < 600 else 'FAIL'}; "
-              f"peak RSS<=8GB {'OK' if etl_rss <= 8 else 'FAIL'}")
+        print(f"RATIO (ETL + export) / copy = {ratio:.2f}  [goal <= 2]")
+        print(f"checks: ratio<=2 {'OK' if ratio <= 2 else 'FAIL'}; peak RSS<=6GB {'OK' if etl_rss <= 6 else 'FAIL'}")
+        print(f"load average (1 min): {load_before:.2f} before, {os.getloadavg()[0]:.2f} after, {os.cpu_count()} cores")
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
