@@ -24,12 +24,16 @@ Where the paper is silent, the choices (each an option; the alternatives were tr
 - ``dropout`` 0.0 in the Transformer layer (short training runs; torch's default 0.1 is the alternative),
   ``layers`` 1 Transformer layer (MIAT, the authors' follow-up, used 1; spec 4.7), post-norm as torch's default.
 What we chose, and how: the defaults above (pool "last", grid "attn", no positional encoding, dropout 0, 1 layer)
-are the validation winner of ``trajmodel ablate`` (trajmodel/ablation.py: each choice changed alone, selected on
-the best validation MSE only). Measured 2026-12-16 on the demo warehouse (data_version 5af5a7ff54b53c7b), 1 seed,
-67 s of CPU training per variant on a heavily loaded 2-core machine (35-90 samples/s, so 2-6 k samples each): best
-validation MSE (ft^2) base 38.3, pos_enc 51.4, pool mean 59.1, pool attn 71.4, dropout 0.1 87.5, grid flatten
-113.2, layers 2 146.9, grid conv 164.0. Runs that short rank how fast a variant starts to learn more than what it
-can learn; ``trajmodel ablate --budget 0 --recipe reference`` (a GPU) is the full check.
+were the validation winner of ``trajmodel ablate`` (trajmodel/ablation.py: each choice changed alone, selected on
+the best validation MSE only) in its first run (1 seed, 67 s per variant, pre-noise data). Rerun 2026-12-16 on
+the demo data with the measurement-error model (data_version 42a195b6a7a6fd0d, simulator 2.0), 2 seeds, 167 s of
+CPU training per run (``trajmodel ablate --seeds 2 --budget 50 --test-every 4``): best validation MSE (ft^2), mean
+[the two seeds] pos_enc on 2.39 [2.48, 2.31], dropout 0.1 2.46 [2.44, 2.47], base 2.57 [2.52, 2.61], grid conv
+2.68 [3.11, 2.26], pool mean 6.6, pool attn 10.3, grid flatten 11.5, layers 2 88.3. The nominal winner is pos_enc
+on, by 0.17 ft^2 over the base; with two seeds that is not significant (Welch t = 1.8), and the budget is wall time
+on a shared machine, so the pos_enc runs saw more samples (67-73 k) than the base runs (48-65 k). We kept the
+defaults; ``--option pos_enc=true`` gives the alternative. Runs that short rank how fast a variant starts to learn
+more than what it can learn; ``trajmodel ablate --budget 0 --recipe reference`` (a GPU) is the full check.
 Speed, same maths: with pool "last" only the step-t query of the last Transformer layer is computed (keys and
 values from all 16 steps), which is exactly the step-t row of the full layer at about 1/16 of its query,
 attention-output and feed-forward cost; the shared LSTMEnc (and the shared TransEnc) run once over the target and
