@@ -21,15 +21,17 @@ Measured 2026-12-16 on the shared 2-core CPU (no GPU lent), demo warehouse /work
 free-core default: 2 cores less the load average, rounded). The reference path runs the same model class, so a
 cheaper model raises the ratio too: the hybrid's own rate is the figure to compare across versions.
 
-    model        before (9845d91^), load 0.70 -> 1.22      after (5b4e188), load 6.18 -> 7.15 (others' jobs)
+    model        before (9845d91^), load 0.70 -> 1.22      after (11130e0), load 2.70 -> 1.10
                  ours/s  ref/s  ratio                      ours/s  ref/s  ratio
-    hybrid          445    202   2.2x                         630    161   3.9x
-    sta-lstm      1,406    344   4.1x                         718    185   3.9x
-    cs-lstm       1,435    267   5.4x                       1,353    253   5.3x
-    cs-lstm-m     1,488    334   4.5x                         875    196   4.5x
-    sa-lstm       1,778    278   6.4x                         838    133   6.3x
-    naive-lstm    7,579  1,516   5.0x                       3,581    906   4.0x
+    hybrid          445    202   2.2x                         934    232   4.0x
+    sta-lstm      1,406    344   4.1x                       1,242    320   3.9x
+    cs-lstm       1,435    267   5.4x                       1,153    240   4.8x
+    cs-lstm-m     1,488    334   4.5x                       1,351    320   4.2x
+    sa-lstm       1,778    278   6.4x                       1,412    246   5.7x
+    naive-lstm    7,579  1,516   5.0x                       6,510  1,348   4.8x
 
+An earlier "after" run (5b4e188, same hybrid code) at load 6.18 -> 7.15 from the other jobs gave hybrid 630 vs
+161 (3.9x), sta-lstm 3.9x, cs-lstm 5.3x, cs-lstm-m 4.5x, sa-lstm 6.3x, naive-lstm 4.0x.
 The hybrid alone after the change, at load 1.22 -> 1.12 (``--models hybrid``): 1,035 ours vs 242 ref, 4.3x
 (before: 445 vs 202). The change (hybrid.py, 9845d91): pool "last" computes only the step-t query of the last
 Transformer layer, and the shared encoder runs once over targets and neighbours; same maths
