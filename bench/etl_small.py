@@ -14,7 +14,9 @@ data lines):
   imports), load 1.18: 40.3 s and 33.8 s wall, of which the server start 23 s and 18 s.
 - 2026-12-16 19:09-19:11, after (parse tasks on threads, server launched before the imports), at load 5.7
   before / 11.0 after (other members' jobs), 66,973 lines (simulator 2.1): 58.8 s and 58.3 s, of which the server
-  start 43 s and 42 s. Not a quiet-machine figure. An untimed run at load 2.2-2.5 (thread runner only, 18:40)
+  start 43 s and 42 s. Not a quiet-machine figure.
+- 2026-12-16 19:25-19:26, same code, load 1.67 before / 1.33 after, 66,973 lines: 29.8 s and 30.5 s wall, of
+  which the server start (counted from its launch, now before the imports) 21 s and 22 s. An untimed run at load 2.2-2.5 (thread runner only, 18:40)
   took 30.3 s, server start 18 s; the parse tasks then ended 1.4 s after the flow began (24 s with the process
   pool at load 5).
 """

@@ -16,6 +16,9 @@ Last measured (2 cores, `flock /work/coord/timing.lock .venv/bin/python bench/et
   load 11.1 before / 6.3 after (other members' jobs at nice 19): ETL 163.2 s + export 13.2 s vs copy 77.3 s
   (78.2 / 76.4 s): ratio 2.28, peak RSS 2.83 GB. Load inflates the copy (DuckDB on both cores) more than the
   ETL, so this ratio is not comparable with the quiet 3.27; the previous session's 2.57 was at load 12-14.
+- 2026-12-16 19:32-19:35, same code, load 1.31 before / 2.10 after: ETL 72.2 s + export 8.3 s vs copy 25.0 s
+  (23.8 / 26.2 s): ratio 3.22, peak RSS 2.96 GB. The goal (<= 2) is not met; the changes did not move the ratio
+  beyond the run-to-run noise (the copy itself was 22 % slower than at 18:24).
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ def _child(args: list[str]) -> tuple[dict, float]:
 
 
 def _phase_synth(out: Path, minutes: float, fmt: str) -> dict:
-    from pipelines.synth.api import write_dataset
+    from pipelines.synth import write_dataset
 
     t0 = time.perf_counter()
     paths = write_dataset(out, seed=0, minutes=minutes, fmt=fmt)
