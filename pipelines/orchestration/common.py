@@ -1,18 +1,14 @@
-"""What both flows share: I/O retries, the tracebacks kept out of expected errors, the pool-worker initializer."""
+"""What both flows share: I/O retries and the tracebacks kept out of expected errors."""
 
 from __future__ import annotations
 
 import logging
-import os
-import threading
-import time
 from typing import Any
 
 import duckdb
 from prefect.cache_policies import NO_CACHE
 
 from pipelines.ingest import IngestError
-from pipelines.memory import tune_process_memory
 from pipelines.stages.common import StageError
 from schemas.warehouse import WarehouseError
 
@@ -58,17 +54,3 @@ def quiet_expected_tracebacks() -> None:
             if not any(isinstance(f, _ExpectedErrorsWithoutTraceback) for f in handler.filters):
                 handler.addFilter(_ExpectedErrorsWithoutTraceback())
 
-
-def exit_with_flow_process() -> None:
-    """Pool-worker initializer: a worker whose flow process died (kill -9) exits instead of lingering; its
-    memory is tuned like the flow process's (pipelines.memory)."""
-    quiet_expected_tracebacks()
-    tune_process_memory()  # the workers parse the raw files: large numpy temporaries
-    parent = os.getppid()
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(1.0)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-flow-process", daemon=True).start()
