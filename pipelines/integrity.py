@@ -22,6 +22,7 @@ rebuilt from the raw files, damaged splits are published again).
 from __future__ import annotations
 
 import json
+import re
 import stat
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +51,8 @@ PUBLISH = "publish splits"
 """The name of the ETL's publish step."""
 DATA_VERSION_CHARS = 16
 """A data version is the first this many hex digits of the publish step's key."""
+VERSION_PATTERN = re.compile(f"[0-9a-f]{{{DATA_VERSION_CHARS}}}")
+"""What a publish writes as a data version (and so the only folder names under splits/ it reads)."""
 VERIFY_STAGE = "verify published warehouse"
 PUBLISHED_SAMPLES = {"train": 5_922_867, "val": 859_769, "test": 1_505_756}
 """Sample counts of the CS-LSTM preprocessing of the six FHWA US-101/I-80 files, as reported by the MIAT paper
@@ -272,12 +275,12 @@ def verify_warehouse(warehouse_dir: Path) -> CheckReport:
     if not wh.db_path.exists():
         report.problems.append(f"{wh.db_path} is missing")
     else:
-        older = interrupted_publish(wh.db_path, manifest)
+        older, against = database_reference(wh, manifest)
         if older:
             report.problems.append(
                 f"{wh.db_path} holds data version {older}, the published splits {manifest['data_version']}: a run "
                 f"was stopped while publishing; `ngsim etl --warehouse {wh.root}` finishes it")
-        problems = database_problems(wh.db_path, version_manifest(wh, older) if older else manifest)
+        problems = database_problems(wh.db_path, against)
         report.problems += problems
         if manifest and "checksums" in manifest and not problems:
             report.checked.append(f"{len(manifest['checksums']['tables'])} tables of {wh.db_path.name} (content hash)")
@@ -330,9 +333,23 @@ def published_damage(wh: Warehouse) -> tuple[list[str], list[str]]:
     splits = [why] if manifest is None else verify_splits(wh.current_splits(), manifest)
     database = []
     if wh.db_path.exists():
-        older = interrupted_publish(wh.db_path, manifest)  # not damage: this run finishes that publish
-        database = database_problems(wh.db_path, version_manifest(wh, older) if older else manifest)
+        _, against = database_reference(wh, manifest)  # an interrupted publish is not damage: this run finishes it
+        database = database_problems(wh.db_path, against)
     return database, splits
+
+
+def database_reference(wh: Warehouse, manifest: dict | None) -> tuple[str | None, dict | None]:
+    """(the interrupted publish's data version or None, the manifest whose table checksums ngsim.duckdb must match).
+
+    The database is checked against the manifest of the version it records only when that is a well-formed
+    version whose kept manifest has table checksums; a made-up or forgotten version (the ``meta`` schema itself is
+    not checksummed) is checked against the published manifest, so a tampered database is still damage."""
+    older = interrupted_publish(wh.db_path, manifest)
+    if older:
+        previous = version_manifest(wh, older)
+        if previous is not None and isinstance(previous.get("checksums", {}).get("tables"), dict):
+            return older, previous
+    return None, manifest
 
 
 def interrupted_publish(db_path: Path, manifest: dict | None) -> str | None:
@@ -350,12 +367,16 @@ def interrupted_publish(db_path: Path, manifest: dict | None) -> str | None:
             rows = con.execute(f"select key from {META_TABLE} where step = ?", [PUBLISH]).fetchall()
     except duckdb.Error:
         return None  # an unreadable file: database_problems names it
-    version = rows[0][0][:DATA_VERSION_CHARS] if rows else None
-    return version if version and version != manifest["data_version"] else None
+    version = rows[0][0][:DATA_VERSION_CHARS] if rows and isinstance(rows[0][0], str) else None
+    if version is None or not VERSION_PATTERN.fullmatch(version):
+        return None  # not a version a publish writes: the database is checked against the published manifest
+    return version if version != manifest["data_version"] else None
 
 
 def version_manifest(wh: Warehouse, version: str) -> dict | None:
     """The manifest of split version ``version`` if it is still kept (the last two are), else None."""
+    if not VERSION_PATTERN.fullmatch(version):
+        return None  # never a path outside splits/
     try:
         manifest = json.loads((wh.splits_root / version / "manifest.json").read_bytes())
     except (OSError, ValueError):

@@ -168,6 +168,25 @@ def test_a_run_stopped_between_the_splits_switch_and_the_database_rename_is_fini
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("recorded", ["0" * 64, "../../../../tmp/x", "ffffffffffffffff-not-kept"])
+def test_a_made_up_publish_key_does_not_pass_a_tampered_database_off_as_an_interrupted_publish(
+        warehouse_copy, recorded):
+    """The meta schema is not checksummed: whatever version the database claims, unless its kept manifest has
+    table checksums the database is checked against the published manifest, and a changed table is damage."""
+    wh = Warehouse(warehouse_copy)
+    con = duckdb.connect(str(wh.db_path))
+    con.execute("update meta.step_keys set key = ? where step = 'publish splits'", [recorded])
+    con.execute("update staging.trajectories set local_y = local_y + 1 "
+                "where vehicle_id = (select min(vehicle_id) from staging.trajectories)")
+    con.close()
+    problems = verify_warehouse(warehouse_copy).problems
+    assert not any("stopped while publishing" in p for p in problems), problems
+    assert any("other contents" in p for p in problems), problems
+    database, _ = published_damage(wh)
+    assert any("other contents" in p for p in database), database
+
+
+@pytest.mark.slow
 def test_a_run_that_would_drop_datasets_stops_unless_allowed(warehouse_copy, sim_raw, tmp_path, code_root):
     before = tree_hashes(warehouse_copy)
     raw = shutil.copytree(sim_raw, tmp_path / "raw")
