@@ -27,7 +27,9 @@ import duckdb
 from pipelines import audit, integrity
 from pipelines.config import EtlConfig
 from pipelines.integrity import DATA_VERSION_CHARS, INTEGRITY_SQL, META_TABLE, PUBLISH
-from pipelines.ingest import RAW_SQL, ParsedFile, file_sha256, list_raw_files, load_parsed, parse_files, plan_ingest
+from pipelines.ingest import (
+    RAW_SQL, ParsedFile, forget_raw_digests, list_raw_files, load_parsed, parse_files, plan_ingest, raw_file_sha256,
+)
 from pipelines.memory import tune_process_memory
 from pipelines.publish import PUBLISH_SQL, publish_outputs
 from pipelines.report import StageReport
@@ -202,7 +204,7 @@ class Runner:
 
 def input_digests(raw_dir: Path) -> list[list[str]]:
     """[file name, sha256] of every raw file, in name order (IngestError for a missing folder)."""
-    return [[f.name, file_sha256(f)] for f in list_raw_files(raw_dir)]
+    return [[f.name, raw_file_sha256(f)] for f in list_raw_files(raw_dir)]
 
 
 def unchanged_run(wh: Warehouse, keys: dict[str, str]) -> EtlResult | None:
@@ -229,6 +231,7 @@ def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: 
     are derived from the code under ``code_root`` (a test points it at an edited copy)."""
     runner = runner or Runner()
     tune_process_memory()
+    forget_raw_digests()  # every raw file is hashed afresh by each run, once
     raw_dir = Path(raw_dir).resolve()
     inputs = input_digests(raw_dir)
     keys = step_keys(inputs, config, code_root)

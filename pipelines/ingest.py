@@ -61,6 +61,8 @@ __all__ = [
     "IngestPlan",
     "ParsedFile",
     "file_sha256",
+    "forget_raw_digests",
+    "raw_file_sha256",
     "list_raw_files",
     "load_parsed",
     "parse_file",
@@ -133,8 +135,9 @@ class IngestPlan:
 
 # -- files ---------------------------------------------------------------------------------------------------
 _DIGESTS: dict[tuple, str] = {}
-"""sha256 of the raw files hashed by this process, by :func:`_stat_key`: a run lists the folder (its step
-keys), plans the ingest and parses each file, and hashes each file once for all three."""
+"""sha256 of the raw files hashed during this run, by :func:`_stat_key`: a run lists the folder (its step keys),
+plans the ingest and parses each file, and hashes each file once for all three. Emptied at the start of every
+run (:func:`forget_raw_digests`), so no digest outlives the run that computed it."""
 
 
 def _stat_key(path: Path) -> tuple:
@@ -145,18 +148,28 @@ def _stat_key(path: Path) -> tuple:
 
 
 def file_sha256(path: Path) -> str:
-    """The file's sha256; hashed once per process for each version of its content (:data:`_DIGESTS`)."""
-    key = _stat_key(path)
-    if key in _DIGESTS:
-        return _DIGESTS[key]
+    """The file's sha256, read and hashed on every call (checksums, downloads)."""
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         while chunk := fh.read(1 << 22):
             h.update(chunk)
-    digest = h.hexdigest()
+    return h.hexdigest()
+
+
+def raw_file_sha256(path: Path) -> str:
+    """A raw file's sha256 within one ETL run: hashed once for each version of its content (:data:`_DIGESTS`)."""
+    key = _stat_key(path)
+    if key in _DIGESTS:
+        return _DIGESTS[key]
+    digest = file_sha256(path)
     if _stat_key(path) == key:  # unchanged while it was read
         _DIGESTS[key] = digest
     return digest
+
+
+def forget_raw_digests() -> None:
+    """Starts a run with no remembered digests (pipelines.etl.run_sequence)."""
+    _DIGESTS.clear()
 
 
 def list_raw_files(raw_dir: Path) -> list[Path]:
@@ -614,7 +627,7 @@ def plan_ingest(raw_dir: Path, db_path: Path) -> IngestPlan:
     plan = IngestPlan(files=files, to_parse=[])
     for p in files:
         entry = log.get(p.name)
-        if entry and entry["ingest_version"] == INGEST_VERSION and entry["sha256"] == file_sha256(p):
+        if entry and entry["ingest_version"] == INGEST_VERSION and entry["sha256"] == raw_file_sha256(p):
             dropped = {"unparsable (raw.rejects)": entry["rows_rejected"]} if entry["rows_rejected"] else {}
             for item in filter(None, entry["skipped_locations"].split(",")):
                 loc, n = item.rsplit(":", 1)

@@ -1,5 +1,6 @@
 """A raw file is hashed once per run: the step keys' listing, the ingest plan and the parse share one sha256
-per version of the file's content (pipelines.ingest.file_sha256), and a rewritten file is hashed again."""
+per version of the file's content (pipelines.ingest.raw_file_sha256), a rewritten file is hashed again, and
+the checksum hash (pipelines.ingest.file_sha256) remembers nothing."""
 
 from __future__ import annotations
 
@@ -47,13 +48,25 @@ def test_listing_plan_and_parse_hash_each_file_once(tmp_path, counting):
 
 def test_a_rewritten_file_is_hashed_again_even_with_its_old_size_and_mtime(tmp_path, counting):
     path = write_txt(tmp_path / download_name(1), sample_rows(1))
-    first = ingest.file_sha256(path)
+    first = ingest.raw_file_sha256(path)
     st = os.stat(path)
     changed = path.read_bytes().replace(b"40.250", b"41.250")  # one speed (ft/s), same width
     assert len(changed) == st.st_size and changed != path.read_bytes()
     path.write_bytes(changed)
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))  # same size, same mtime: only the ctime tells
-    second = ingest.file_sha256(path)
+    second = ingest.raw_file_sha256(path)
     assert second == hashlib.sha256(changed).hexdigest() != first
     assert ingest.parse_file(path, tmp_path / "work").sha256 == second
     assert counting.made == 2
+
+
+def test_checksums_and_a_new_run_hash_the_file_again(tmp_path, counting):
+    path = write_txt(tmp_path / download_name(1), sample_rows(1))
+    ingest.raw_file_sha256(path)
+    ingest.raw_file_sha256(path)
+    assert counting.made == 1
+    ingest.file_sha256(path)  # integrity checksums and downloads: never remembered
+    assert counting.made == 2
+    ingest.forget_raw_digests()  # what every run_sequence does first
+    ingest.raw_file_sha256(path)
+    assert counting.made == 3
