@@ -17,6 +17,7 @@ import socket
 import subprocess
 import sys
 import time
+import tomllib
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,11 +99,28 @@ def serve_url(warehouse_dir: Path) -> str | None:
     return None
 
 
+def profile_api_url() -> str | None:
+    """The PREFECT_API_URL of the active profile in ``$PREFECT_PROFILES_PATH`` or ``$PREFECT_HOME/profiles.toml``
+    (default ``~/.prefect``),
+    read with the standard library; None when there is none or the file cannot be read (Prefect's own settings,
+    read later by :func:`pipelines.orchestration.server.prefect_api`, have the last word either way)."""
+    home = Path(os.environ.get("PREFECT_HOME") or Path.home() / ".prefect").expanduser()
+    path = Path(os.environ.get("PREFECT_PROFILES_PATH") or home / "profiles.toml").expanduser()
+    try:
+        profiles = tomllib.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    active = os.environ.get("PREFECT_PROFILE") or profiles.get("active")
+    entry = (profiles.get("profiles") or {}).get(active) if isinstance(active, str) else None
+    url = entry.get("PREFECT_API_URL") if isinstance(entry, dict) else None
+    return url if isinstance(url, str) and url else None
+
+
 def launch_early(warehouse_dir: Path) -> LocalServer | None:
     """The local server for a command on ``warehouse_dir``, launched before Prefect is imported; None when
-    PREFECT_API_URL is in the environment or an `ngsim serve` for this warehouse answers (the profile is read
-    later, with Prefect's settings, and may still stop it)."""
-    if os.environ.get("PREFECT_API_URL") or serve_url(warehouse_dir):
+    PREFECT_API_URL is in the environment or the active profile, or an `ngsim serve` for this warehouse answers
+    (Prefect's settings are read later and may still stop it, e.g. for a ``prefect.toml`` that names an API)."""
+    if os.environ.get("PREFECT_API_URL") or profile_api_url() or serve_url(warehouse_dir):
         return None
     return launch(local_home(warehouse_dir))
 

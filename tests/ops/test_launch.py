@@ -44,6 +44,18 @@ def test_nothing_is_launched_when_the_environment_names_an_api(tmp_path, monkeyp
     assert not (tmp_path / "wh").exists()
 
 
+def test_nothing_is_launched_when_the_active_profile_names_an_api(tmp_path, monkeypatch):
+    (tmp_path / "profiles.toml").write_text('active = "mine"\n\n[profiles.mine]\n'
+                                            'PREFECT_API_URL = "http://127.0.0.1:4299/api"\n')
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path))
+    for name in ("PREFECT_API_URL", "PREFECT_PROFILE", "PREFECT_PROFILES_PATH"):
+        monkeypatch.delenv(name, raising=False)
+    assert launch.launch_early(tmp_path / "wh") is None
+    assert not (tmp_path / "wh").exists()
+    monkeypatch.setenv("PREFECT_PROFILE", "other")  # a profile without an API: the local server is needed
+    assert launch.profile_api_url() is None
+
+
 def test_the_profile_api_wins_and_the_launched_server_is_stopped(tmp_path, monkeypatch, healthy_api):
     (tmp_path / "profiles.toml").write_text(f'active = "mine"\n\n[profiles.mine]\nPREFECT_API_URL = "{healthy_api}"\n')
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path))
