@@ -19,7 +19,7 @@ from trajmodel.losses import gaussian_nll, mixture_nll
 from trajmodel.metrics import FT_TO_M, StepErrors
 from trajmodel.models import build_model
 from trajmodel.runs import append_results, data_source, get_run, run_dir, utc_now
-from trajmodel.train import load_weights, pick_device
+from trajmodel.train import CheckpointMismatch, load_weights, pick_device
 
 FRAME_S = 0.1
 
@@ -114,9 +114,17 @@ def load_run_model(warehouse_dir: Path, run_id: str, device="cpu"):
     before best.pt existed, its checkpoint.pt (trajmodel.train.load_weights). The row's ``checkpoint`` names the file."""
     run = get_run(warehouse_dir, run_id)
     ckpt, run["checkpoint"] = load_weights(run_dir(warehouse_dir, run_id), run["model"])
-    cfg = ckpt["config"]
+    path = run_dir(warehouse_dir, run_id) / run["checkpoint"]
+    cfg = ckpt.get("config")
+    if not isinstance(cfg, dict) or "protocol" not in cfg:
+        raise CheckpointMismatch(f"{path} records no training config (protocol, model options): it cannot be scored")
     model = build_model(run["model"], fut_len(cfg["protocol"]), **cfg.get("model_options", {}))
-    model.load_state_dict(ckpt["state_dict"])
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as err:  # weights of another version of the model's code
+        first = str(err).splitlines()[0]
+        raise CheckpointMismatch(f"{path}: its weights do not fit the current {run['model']} model ({first}); "
+                                 f"train a new run") from None
     return run, model.to(device)
 
 

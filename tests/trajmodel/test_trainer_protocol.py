@@ -98,6 +98,12 @@ def test_a_run_from_before_best_pt_is_scored_from_its_checkpoint_pt(sim_warehous
     assert "predates best.pt; scored its checkpoint.pt" in res.output
     old = evaluate_run(sim_warehouse, rid, "test", max_samples=300, write_reports=False)
     assert old["checkpoint"] == "checkpoint.pt" and new["checkpoint"] == "best.pt" and old["rmse_ft"] == new["rmse_ft"]
+    legacy = torch.load(folder / "checkpoint.pt", weights_only=False)
+    legacy["state_dict"] = {("old_" + k): v for k, v in legacy["state_dict"].items()}  # another version's names
+    torch.save(legacy, folder / "checkpoint.pt")
+    res = CliRunner().invoke(app, ["evaluate", "--warehouse", str(sim_warehouse), "--run", rid])
+    assert res.exit_code == 1 and "its weights do not fit the current sta-lstm model" in res.output, res.output
+    assert "Traceback" not in res.output
     (folder / "checkpoint.pt").unlink()
     res = CliRunner().invoke(app, ["evaluate", "--warehouse", str(sim_warehouse), "--run", rid])
     assert res.exit_code == 1 and "has no best.pt (nor an older run's checkpoint.pt)" in res.output
