@@ -7,7 +7,9 @@ Each phase runs in its own child process, and its peak RSS is that child's ru_ma
 1. synth: `pipelines.synth.write_dataset` writes the six files (skipped when --keep DIR already holds them);
 2. copy: the baseline, a plain DuckDB CSV -> Parquet copy of the same files (typed columns for the CSV layouts;
    one VARCHAR per line for the whitespace .txt, which DuckDB's CSV reader cannot split);
-3. ingest: the ETL's ingest step (`pipelines.etl.ingest_step`) into a fresh DuckDB file.
+3. ingest: the ETL's ingest step (`pipelines.etl.ingest_step`) into a fresh DuckDB file. Since the step also
+   writes the datasets-present row and the raw-data audit (pipelines.audit), its time includes them; figures
+   from before that (the old `ingest_folder`) are parse + load only and not comparable.
 Prints rows/s, seconds and peak RSS per phase, and ingest time over the baseline's.
 """
 

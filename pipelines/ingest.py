@@ -439,7 +439,7 @@ def parse_files(files: list[Path], work_dir: Path, config: EtlConfig = EtlConfig
     """:func:`parse_file` of every file, in order, ``workers`` at a time (default: one per core). Threads, not
     processes: Polars, numpy, hashlib and file reads release the GIL, and threads need no spawn (Polars' pool
     does not survive a fork) nor a __main__ guard in the caller."""
-    workers = min(len(files), os.cpu_count() or 1) if workers is None else workers
+    workers = min(len(files), len(os.sched_getaffinity(0))) if workers is None else workers
     if workers <= 1:
         return [parse_file(p, work_dir, config) for p in files]
     with ThreadPoolExecutor(max_workers=workers) as pool:

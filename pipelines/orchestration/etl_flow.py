@@ -161,8 +161,8 @@ def report_markdown(result: EtlResult, title: str = "ngsim-etl stage report") ->
             f"Skipped as unchanged (same input file hashes and code): {skipped}\n")
 
 
-PARSE_THREADS = os.cpu_count() or 1
-"""Raw files parsed at once, one per core, on threads of the flow process (Polars, numpy and hashlib release
+PARSE_THREADS = len(os.sched_getaffinity(0))
+"""Raw files parsed at once, one per usable core (CPU affinity), on threads of the flow process (Polars, numpy and hashlib release
 the GIL): a process pool's workers each import Prefect and the pipeline first, 8-24 s on 2 cores."""
 
 
