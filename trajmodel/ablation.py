@@ -7,7 +7,10 @@ changed alone: pool mean / attn; grid flatten / conv; positional encoding on; dr
 Each variant is trained with the benchmark's recipe and seeds (:mod:`trajmodel.benchmark`; the budget is split
 equally over the variants' runs and the sta-lstm runs), and its score is the mean over seeds of the best
 validation loss (MSE, ft^2, on the same evenly spaced validation samples for every run). The variant with the
-lowest score is selected; the test split is used only after that, to compare the selected variant with
+lowest score is selected if it beats the base beyond seed noise (:func:`select_variant`: a one-sided Welch t-test
+over the seeds' best validation losses at 5 %; with one seed there is no such test and the lowest score is taken);
+otherwise the base stays selected, so that a gap smaller than the run-to-run spread never moves the model's
+defaults. The test split is used only after that, to compare the selected variant with
 sta-lstm (trained with the same recipe, seeds and budget per run) by the paired cluster bootstrap of
 :mod:`trajmodel.stats`. The report says whether the selected hybrid beats sta-lstm at every step with the
 interval of the difference excluding zero, whatever the answer is. Written to ``reports/ablation-<protocol>.{json,md}``.
@@ -21,6 +24,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from scipy import stats as scipy_stats
 
 from schemas.warehouse import Warehouse
 from trajmodel import stats
@@ -68,9 +72,10 @@ def run_ablation(cfg: BenchmarkConfig, *, variants: list[tuple[str, dict]] | Non
         rows.append({"variant": name, "options": options, "runs": runs, "val_loss": score,
                      "val_loss_sd": float(np.std(losses, ddof=1)) if len(losses) > 1 else None})
         log(f"hybrid {name}: best validation loss {score:.4f} ft^2 (mean of {len(losses)} seed(s))")
-    winner = min(rows, key=lambda r: r["val_loss"])
+    winner, reason = select_variant(rows)
     for r in rows:
         r["selected"] = r is winner
+    log(f"selected: hybrid {winner['variant']} ({reason})")
     base_runs = [train(train_config(cfg, BASELINE, cfg.seed + k, budget_s), progress=progress) for k in range(cfg.seeds)]
 
     # the test split, only now: the selected variant against sta-lstm
@@ -94,11 +99,39 @@ def run_ablation(cfg: BenchmarkConfig, *, variants: list[tuple[str, dict]] | Non
         "horizon_s": horizons(cfg.protocol), "budget_s_per_run": budget_s, "baseline": BASELINE,
         "test_samples": int(ts.index.shape[0]), "test_split_samples": len(data), "test_vehicles": ts.n_clusters,
         "variants": rows, "selected": winner["variant"], "selected_options": winner["options"],
+        "selection_reason": reason,
         "runs": runs_info, "models": models, "beats_baseline_at_every_step": beats,
     }
     if write:
         result["files"] = write_ablation(wh, result)
     return result
+
+
+SELECTION_ALPHA = 0.05
+"""One-sided level of the Welch t-test a variant must pass against the base to be selected."""
+
+
+def seed_losses(row: dict) -> list[float]:
+    return [r["best_val_loss"] for r in row["runs"] if r.get("best_val_loss") is not None]
+
+
+def select_variant(rows: list[dict], base: str = "base") -> tuple[dict, str]:
+    """(the selected row, why): the lowest mean best validation loss, if that variant is the base, or beats the
+    base beyond seed noise (one-sided Welch t-test over the seeds' losses, p < :data:`SELECTION_ALPHA`), or
+    either has a single seed (no test possible; said so); otherwise the base. Validation losses only."""
+    lowest = min(rows, key=lambda r: r["val_loss"])
+    base_row = next((r for r in rows if r["variant"] == base), None)
+    if base_row is None or lowest is base_row:
+        return lowest, "the lowest mean validation loss"
+    a, b = seed_losses(lowest), seed_losses(base_row)
+    if len(a) < 2 or len(b) < 2:
+        return lowest, "the lowest mean validation loss; one seed, so its gap to the base is not tested against seed noise"
+    p = float(scipy_stats.ttest_ind(a, b, equal_var=False, alternative="less").pvalue)
+    if p < SELECTION_ALPHA:
+        return lowest, f"the lowest mean validation loss, below the base's beyond seed noise (Welch t, one-sided p = {p:.3f})"
+    return base_row, (f"{lowest['variant']} has the lowest mean validation loss ({lowest['val_loss']:.4f} against the "
+                      f"base's {base_row['val_loss']:.4f} ft^2), but not beyond seed noise (Welch t, one-sided p = "
+                      f"{p:.2f} >= {SELECTION_ALPHA}), so the base stays selected")
 
 
 def conclusion(result: dict) -> str:
@@ -122,6 +155,7 @@ def markdown(result: dict) -> str:
              describe({**result, "config": result["config"]}) + ".", "",
              "Selection on the validation loss only (mean over seeds of each run's best validation MSE, ft^2); "
              "the test split is used after the selection.", "",
+             f"Selected: {sel}: {result.get('selection_reason', 'the lowest mean validation loss')}.", "",
              "| variant | options | best val loss (ft^2), mean over seeds | SD over seeds | stopped by | selected |",
              "|---|---|---:|---:|---|---|"]
     for r in result["variants"]:

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from schemas.warehouse import Warehouse
 from trajmodel import stats
-from trajmodel.ablation import run_ablation
+from trajmodel.ablation import run_ablation, select_variant
 from trajmodel.benchmark import GROUPS, BenchmarkConfig, ScoredSet, model_statistics, reduce_scores
 from trajmodel.cli import app
 from trajmodel.data import open_split
@@ -162,7 +162,8 @@ def test_ablation_selects_on_validation_and_reports_the_test_comparison(sim_ware
     cfg = BenchmarkConfig(warehouse=str(sim_warehouse), seeds=1, budget_min=0.15, n_boot=200, device="cpu")
     res = run_ablation(cfg, variants=[("base", {}), ("pool=mean", {"pool": "mean"})], progress=False, log=lambda s: None)
     losses = {r["variant"]: r["val_loss"] for r in res["variants"]}
-    assert res["selected"] == min(losses, key=losses.get)
+    assert res["selected"] == min(losses, key=losses.get)  # one seed: the lowest, and the report says why
+    assert "one seed" in res["selection_reason"]
     assert [r["variant"] for r in res["variants"] if r["selected"]] == [res["selected"]]
     label = f"hybrid[{res['selected']}]"
     assert set(res["models"]) == {label, "sta-lstm"}
@@ -170,3 +171,20 @@ def test_ablation_selects_on_validation_and_reports_the_test_comparison(sim_ware
     assert res["beats_baseline_at_every_step"] == all(v < 0 and s for v, s in zip(d["value"], d["significant"]))
     md = (Warehouse(sim_warehouse).reports_dir / "ablation-sta.md").read_text()
     assert "**selected**" in md and ("does NOT beat" in md or "beats sta-lstm at every step" in md)
+
+
+def _row(variant, losses):
+    return {"variant": variant, "val_loss": float(np.mean(losses)),
+            "runs": [{"best_val_loss": v} for v in losses]}
+
+
+def test_a_variant_replaces_the_base_only_beyond_seed_noise():
+    clear = [_row("base", [2.60, 2.61, 2.59]), _row("pos_enc=on", [2.30, 2.31, 2.29]), _row("layers=2", [9.0, 8.0, 9.5])]
+    assert select_variant(clear)[0]["variant"] == "pos_enc=on"
+    noisy = [_row("base", [2.52, 2.61]), _row("pos_enc=on", [2.48, 2.31])]  # the 2026-12-16 ablation's losses
+    row, why = select_variant(noisy)
+    assert row["variant"] == "base" and "not beyond seed noise" in why
+    one_seed = [_row("base", [2.5]), _row("pool=mean", [2.4])]
+    row, why = select_variant(one_seed)
+    assert row["variant"] == "pool=mean" and "one seed" in why
+    assert select_variant([_row("base", [2.0, 2.1]), _row("grid=conv", [3.0, 3.1])])[0]["variant"] == "base"

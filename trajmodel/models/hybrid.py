@@ -30,9 +30,10 @@ the demo data with the measurement-error model (data_version 42a195b6a7a6fd0d, s
 CPU training per run (``trajmodel ablate --seeds 2 --budget 50 --test-every 4``): best validation MSE (ft^2), mean
 [the two seeds] pos_enc on 2.39 [2.48, 2.31], dropout 0.1 2.46 [2.44, 2.47], base 2.57 [2.52, 2.61], grid conv
 2.68 [3.11, 2.26], pool mean 6.6, pool attn 10.3, grid flatten 11.5, layers 2 88.3. The nominal winner is pos_enc
-on, by 0.17 ft^2 over the base; with two seeds that is not significant (Welch t = 1.8), and the budget is wall time
-on a shared machine, so the pos_enc runs saw more samples (67-73 k) than the base runs (48-65 k). We kept the
-defaults; ``--option pos_enc=true`` gives the alternative. Runs that short rank how fast a variant starts to learn
+on, by 0.17 ft^2 over the base; with two seeds that is not beyond seed noise (one-sided Welch t-test p = 0.13),
+and the budget is wall time on a shared machine, so the pos_enc runs saw more samples (67-73 k) than the base runs
+(48-65 k). ``trajmodel ablate``'s selection rule (trajmodel.ablation.select_variant) therefore keeps the base as
+the validation winner, and the defaults stay; ``--option pos_enc=true`` gives the alternative. Runs that short rank how fast a variant starts to learn
 more than what it can learn; ``trajmodel ablate --budget 0 --recipe reference`` (a GPU) is the full check.
 Speed, same maths: with pool "last" only the step-t query of the last Transformer layer is computed (keys and
 values from all 16 steps), which is exactly the step-t row of the full layer at about 1/16 of its query,
