@@ -69,8 +69,11 @@ def main() -> None:
                   f"load average {os.getloadavg()[0]:.2f}", flush=True)
             ngsim = Path(sys.executable).with_name("ngsim")
             t1 = time.perf_counter()
-            subprocess.run([str(ngsim), "etl", "--raw", str(raw), "--warehouse", str(wh)], check=True,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            etl = subprocess.run([str(ngsim), "etl", "--raw", str(raw), "--warehouse", str(wh)],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            if etl.returncode != 0:  # say why, instead of a bare CalledProcessError
+                sys.exit(f"ngsim etl --raw {raw} --warehouse {wh} exited {etl.returncode}; its last stderr lines:\n"
+                         + "\n".join(etl.stderr.splitlines()[-30:]))
             print(f"ETL in {time.perf_counter() - t1:.0f} s", flush=True)
         con = duckdb.connect(str(wh / "ngsim.duckdb"), read_only=True)
         results = []
