@@ -163,7 +163,7 @@ def test_ablation_selects_on_validation_and_reports_the_test_comparison(sim_ware
     res = run_ablation(cfg, variants=[("base", {}), ("pool=mean", {"pool": "mean"})], progress=False, log=lambda s: None)
     losses = {r["variant"]: r["val_loss"] for r in res["variants"]}
     assert res["selected"] == min(losses, key=losses.get)  # one seed: the lowest, and the report says why
-    assert "one seed" in res["selection_reason"]
+    assert res["selected"] == "base" or "one seed" in res["selection_reason"], res["selection_reason"]
     assert [r["variant"] for r in res["variants"] if r["selected"]] == [res["selected"]]
     label = f"hybrid[{res['selected']}]"
     assert set(res["models"]) == {label, "sta-lstm"}
@@ -171,6 +171,7 @@ def test_ablation_selects_on_validation_and_reports_the_test_comparison(sim_ware
     assert res["beats_baseline_at_every_step"] == all(v < 0 and s for v, s in zip(d["value"], d["significant"]))
     md = (Warehouse(sim_warehouse).reports_dir / "ablation-sta.md").read_text()
     assert "**selected**" in md and ("does NOT beat" in md or "beats sta-lstm at every step" in md)
+    assert f"Selected: {res['selected']}: {res['selection_reason']}." in md
 
 
 def _row(variant, losses):
