@@ -8,7 +8,10 @@ import hashlib
 import shutil
 import signal
 import subprocess
+import threading
 import time
+from contextlib import contextmanager
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
@@ -89,3 +92,28 @@ def served(raw_dir, tmp_path_factory):
 def prefect_server(served) -> str:
     """The API URL of the session's real Prefect server (the one `ngsim serve` started)."""
     return served["url"]
+
+
+@contextmanager
+def health_api(ready_after_s: float = 0.0):
+    """An HTTP server on 127.0.0.1 whose /api/health answers 503 for its first ``ready_after_s`` seconds, then
+    200; yields its API URL (``http://127.0.0.1:<port>/api``)."""
+    started = time.monotonic()
+
+    class Health(BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 - the http.server API
+            if self.path != "/api/health":
+                self.send_response(404)
+            else:
+                self.send_response(200 if time.monotonic() - started >= ready_after_s else 503)
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), Health)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    try:
+        yield f"http://127.0.0.1:{httpd.server_address[1]}/api"
+    finally:
+        httpd.shutdown()

@@ -4,32 +4,20 @@ user's Prefect configuration still decides: a launched server that is not used i
 from __future__ import annotations
 
 import subprocess
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
 from pipelines.orchestration import launch, server
 from schemas.warehouse import WarehouseError
+from tests.ops.conftest import health_api
 
 
 @pytest.fixture
 def healthy_api():
     """An HTTP server whose /api/health answers 200."""
-
-    class Health(BaseHTTPRequestHandler):
-        def do_GET(self):  # noqa: N802 - the http.server API
-            self.send_response(200 if self.path == "/api/health" else 404)
-            self.end_headers()
-
-        def log_message(self, *args):
-            pass
-
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), Health)
-    threading.Thread(target=httpd.serve_forever, daemon=True).start()
-    yield f"http://127.0.0.1:{httpd.server_address[1]}/api"
-    httpd.shutdown()
+    with health_api() as url:
+        yield url
 
 
 def stand_in(tmp_path) -> launch.LocalServer:

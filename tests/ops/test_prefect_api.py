@@ -3,14 +3,13 @@ is waited for with backoff and progress lines, within a stated limit."""
 
 from __future__ import annotations
 
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
 from pipelines.orchestration import server
 from schemas.warehouse import WarehouseError
+from tests.ops.conftest import health_api
 
 
 def test_the_active_profile_api_url_is_the_configured_one(tmp_path, monkeypatch):
@@ -31,21 +30,8 @@ def test_the_active_profile_api_url_is_the_configured_one(tmp_path, monkeypatch)
 @pytest.fixture
 def late_server():
     """An HTTP server whose /api/health answers 503 for its first 1.5 s, then 200."""
-    started = time.monotonic()
-
-    class Health(BaseHTTPRequestHandler):
-        def do_GET(self):  # noqa: N802 - the http.server API
-            ok = self.path == "/api/health" and time.monotonic() - started > 1.5
-            self.send_response(200 if ok else 503)
-            self.end_headers()
-
-        def log_message(self, *args):
-            pass
-
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), Health)
-    threading.Thread(target=httpd.serve_forever, daemon=True).start()
-    yield f"http://127.0.0.1:{httpd.server_address[1]}/api"
-    httpd.shutdown()
+    with health_api(ready_after_s=1.5) as url:
+        yield url
 
 
 def test_a_server_slow_to_answer_is_waited_for_with_progress(late_server, monkeypatch):
