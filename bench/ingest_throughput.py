@@ -77,10 +77,11 @@ def _phase_copy(raw: Path, fmt: str, work: Path) -> dict:
 def _phase_ingest(raw: Path, work: Path) -> dict:
     from pipelines.config import EtlConfig
     from pipelines.etl import ingest_step
+    from pipelines.rawfolder import list_raw_files
 
     db = work / "bench.duckdb"
     t0 = time.perf_counter()
-    step = ingest_step(raw, db, EtlConfig(), key="bench")
+    step = ingest_step(list_raw_files(raw), db, EtlConfig(), key="bench")
     reports = [r for r in step.reports if r.stage.startswith("ingest:")]
     seconds = time.perf_counter() - t0
     return {"rows": sum(r.rows_out for r in reports), "seconds": seconds,

@@ -88,18 +88,17 @@ def etl(
 ) -> None:
     """Run the ngsim-etl flow in-process: ingest, stages, validated Parquet splits."""
     from pipelines.orchestration.launch import launch_early, stop_process
+    from pipelines.rawfolder import IngestError, list_raw_files
 
-    # the local Prefect server (if one is needed) starts now, while Prefect and the pipeline are imported;
-    # a missing raw folder is told before any of that
-    launched = launch_early(warehouse) if raw.is_dir() else None
+    # the raw folder is listed once, before anything starts (a missing, empty or unreadable one is told at
+    # once); the local Prefect server (if one is needed) starts next, while Prefect and the pipeline are imported
     try:
-        from pipelines.ingest import IngestError, list_raw_files
-
-        try:
-            list_raw_files(raw)
-        except IngestError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(1)
+        files = list_raw_files(raw)
+    except IngestError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    launched = launch_early(warehouse)
+    try:
         from pipelines.orchestration.common import EXPECTED_ERRORS
         from pipelines.orchestration.etl_flow import print_report, run_etl_flow
         from pipelines.orchestration.server import prefect_api
@@ -107,7 +106,7 @@ def etl(
         try:
             with prefect_api(warehouse, say=lambda line: typer.echo(line, err=True), launched=launched):
                 out = run_etl_flow(raw, warehouse, max_reject_fraction, dask_address, allow_partial=allow_partial,
-                                   strict=strict)
+                                   strict=strict, raw_files=files)
         except EXPECTED_ERRORS as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(1)

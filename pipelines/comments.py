@@ -23,6 +23,7 @@ import schemas.features
 import schemas.raw
 import schemas.splits
 import schemas.staging
+from pipelines.versions import sql_text
 
 SCHEMA_MODULES = (schemas.raw, schemas.staging, schemas.features, schemas.splits)
 OTHER_TABLES = {
@@ -93,10 +94,7 @@ def column_text(table: str, column) -> str:
 def comments(con: duckdb.DuckDBPyConnection) -> list[tuple[str, str, str | None, str]]:
     """(kind TABLE|VIEW, "schema.table", column or None, text) for every table, view and column of the
     connection's database that the schemas (or :data:`OTHER_TABLES`) describe."""
-    objects = con.execute(
-        "select 'TABLE', schema_name, table_name from duckdb_tables() where database_name = current_database() "
-        "and not internal union all select 'VIEW', schema_name, view_name from duckdb_views() "
-        "where database_name = current_database() and not internal order by 2, 3").fetchall()
+    objects = con.execute(sql_text("queries/catalog_objects")).fetchall()
     models = table_models()
     out = []
     for kind, schema, table in objects:
@@ -107,9 +105,7 @@ def comments(con: duckdb.DuckDBPyConnection) -> list[tuple[str, str, str | None,
             continue
         out.append((kind, name, None, text or _plain(model.__doc__)))
         schemas_of = [m.to_schema().columns for m in COLUMN_MODELS.get(name, (model,) if model else ())]
-        for (col,) in con.execute("select column_name from duckdb_columns() where database_name = "
-                                  "current_database() and schema_name = ? and table_name = ? order by column_index",
-                                  [schema, table]).fetchall():
+        for (col,) in con.execute(sql_text("queries/table_columns"), {"schema": schema, "table": table}).fetchall():
             field = next((c for columns in schemas_of for key, c in columns.items()
                           if key == col or (c.regex and re.fullmatch(key, col))), None)
             if field is not None:

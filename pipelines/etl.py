@@ -28,10 +28,11 @@ from pipelines import audit, integrity
 from pipelines.config import EtlConfig
 from pipelines.integrity import DATA_VERSION_CHARS, INTEGRITY_SQL, META_TABLE, PUBLISH
 from pipelines.ingest import (
-    RAW_SQL, ParsedFile, forget_raw_digests, list_raw_files, load_parsed, parse_files, plan_ingest, raw_file_sha256,
+    RAW_SQL, ParsedFile, forget_raw_digests, load_parsed, parse_files, plan_ingest, raw_file_sha256,
 )
 from pipelines.memory import tune_process_memory
 from pipelines.publish import PUBLISH_SQL, publish_outputs
+from pipelines.rawfolder import IngestError, list_raw_files
 from pipelines.report import StageReport
 from pipelines.stages import STAGES, Stage
 from pipelines.stages.common import connect, sql_text
@@ -104,10 +105,10 @@ def recorded_step(db_path: Path, name: str) -> tuple[str, list[StageReport]] | N
     if not db_path.exists():
         return None
     with connect(db_path, read_only=True) as con:
-        have = {f"{s}.{t}" for s, t in con.sql("select schema_name, table_name from duckdb_tables()").fetchall()}
+        have = {f"{s}.{t}" for s, t in con.execute(sql_text("queries/catalog_tables")).fetchall()}
         if META_TABLE not in have:
             return None
-        rows = con.execute(f"select key, tables, reports from {META_TABLE} where step = ?", [name]).fetchall()
+        rows = con.execute(sql_text("queries/step_record"), {"step": name}).fetchall()
     if not rows:
         return None
     key, tables, reports = rows[0]
@@ -138,15 +139,16 @@ def plain_parse_all(files: list[Path], work_dir: Path, config: EtlConfig) -> lis
     return parse_files(files, work_dir, config)  # one file per core at a time, on threads
 
 
-def ingest_step(raw_dir: Path, db_path: Path, config: EtlConfig, key: str, parse_all=plain_parse_all,
+def ingest_step(files: list[Path], db_path: Path, config: EtlConfig, key: str, parse_all=plain_parse_all,
                 load=load_parsed) -> StepResult:
-    """raw.*: the new and changed raw files parsed (``parse_all``, possibly in parallel) and loaded by one
-    writer (``load``); files unchanged since their recorded ingest (same sha256 and parser code) are not
-    parsed again."""
+    """raw.*: of ``files`` (the raw folder's listing, :func:`pipelines.rawfolder.list_raw_files`), the new
+    and changed ones parsed (``parse_all``, possibly in parallel) and loaded by one writer (``load``); files
+    unchanged since their recorded ingest (same sha256, parser code and reject allowance) are not parsed
+    again."""
     cached = cached_reports(db_path, INGEST, key)
     if cached is not None:
         return StepResult(INGEST, cached, key, skipped=True)
-    plan = plan_ingest(raw_dir, db_path)
+    plan = plan_ingest(files, db_path, config)
     work_dir = db_path.with_name(db_path.name + ".parse")  # swept by Warehouse.building after a crash
     work_dir.mkdir(exist_ok=True)
     try:
@@ -192,8 +194,8 @@ class Runner:
     """How :func:`run_sequence` executes its steps. This one calls them in this process, one after the other;
     the Prefect flow's runner (pipelines.orchestration.etl_flow) runs each as a named task."""
 
-    def ingest(self, raw_dir: Path, db_path: Path, config: EtlConfig, key: str) -> StepResult:
-        return ingest_step(raw_dir, db_path, config, key)
+    def ingest(self, files: list[Path], db_path: Path, config: EtlConfig, key: str) -> StepResult:
+        return ingest_step(files, db_path, config, key)
 
     def stage(self, stage: Stage, db_path: Path, config: EtlConfig, key: str) -> StepResult:
         return stage_step(stage, db_path, config, key)
@@ -202,9 +204,29 @@ class Runner:
         return publish_step(db_path, warehouse_dir, config, key)
 
 
-def input_digests(raw_dir: Path) -> list[list[str]]:
-    """[file name, sha256] of every raw file, in name order (IngestError for a missing folder)."""
-    return [[f.name, raw_file_sha256(f)] for f in list_raw_files(raw_dir)]
+def input_digests(files: list[Path]) -> list[list[str]]:
+    """[file name, sha256] of every raw file of the listing, in its order (IngestError for one that went away
+    or became unreadable since it was listed)."""
+    digests = []
+    for f in files:
+        try:
+            digests.append([f.name, raw_file_sha256(f)])
+        except OSError as exc:
+            raise IngestError(f"{f}: cannot be read ({exc.strerror or exc}); it was listed in the raw folder "
+                              "when the run began") from None
+    return digests
+
+
+def listed_files(raw_dir: Path, names: Sequence[str] | None) -> list[Path]:
+    """The raw folder's files: ``names`` when the caller listed the folder already (`ngsim etl` does, before
+    it starts anything), else listed now. A name must be a plain, visible file name in ``raw_dir`` (flow
+    parameters are user input)."""
+    if names is None:
+        return list_raw_files(raw_dir)
+    for n in names:
+        if not isinstance(n, str) or n != Path(n).name or n.startswith(".") or n in ("", ".."):
+            raise IngestError(f"raw file {n!r}: expected a file name inside the raw folder {raw_dir}")
+    return [raw_dir / n for n in sorted(names)]
 
 
 def unchanged_run(wh: Warehouse, keys: dict[str, str]) -> EtlResult | None:
@@ -226,14 +248,16 @@ def unchanged_run(wh: Warehouse, keys: dict[str, str]) -> EtlResult | None:
 
 
 def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: Runner | None = None,
-                 code_root: Path = REPO_ROOT) -> EtlResult:
+                 code_root: Path = REPO_ROOT, raw_names: Sequence[str] | None = None) -> EtlResult:
     """Builds a private copy of ngsim.duckdb, runs every step in it and publishes it atomically. The step keys
-    are derived from the code under ``code_root`` (a test points it at an edited copy)."""
+    are derived from the code under ``code_root`` (a test points it at an edited copy). ``raw_names``: the
+    raw folder's listing when the caller made it already; the folder is listed once per run either way."""
     runner = runner or Runner()
     tune_process_memory()
     forget_raw_digests()  # every raw file is hashed afresh by each run, once
     raw_dir = Path(raw_dir).resolve()
-    inputs = input_digests(raw_dir)
+    files = listed_files(raw_dir, raw_names)
+    inputs = input_digests(files)
     keys = step_keys(inputs, config, code_root)
     wh = Warehouse(warehouse_dir)
     wh.root.mkdir(parents=True, exist_ok=True)
@@ -253,7 +277,7 @@ def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: 
             result.steps.append(StepResult(integrity.VERIFY_STAGE, [damage], ""))
         with wh.building(fresh=bool(damaged_db)) as db:  # a damaged ngsim.duckdb is rebuilt from the raw files
             entered = True
-            result.steps.append(runner.ingest(raw_dir, db, config, keys[INGEST]))
+            result.steps.append(runner.ingest(files, db, config, keys[INGEST]))
             integrity.record_provenance(db, raw_dir)
             integrity.check_datasets(db, wh, config.allow_partial)
             audit.enforce(result.steps[-1].reports, config.strict)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import stat
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -34,7 +33,6 @@ from pandera.errors import SchemaError, SchemaErrors
 from pipelines.config import EtlConfig
 from pipelines.layouts import (
     POLARS_TYPES,
-    IngestError,
     Layout,
     check_bounds,
     detect_layout,
@@ -42,6 +40,7 @@ from pipelines.layouts import (
     read_clean,
     read_lines,
 )
+from pipelines.rawfolder import IngestError, list_raw_files, require_readable_file
 from pipelines.report import StageReport
 from pipelines.stages.common import connect, sql_text
 from pipelines.versions import code_files, code_hash
@@ -170,37 +169,6 @@ def raw_file_sha256(path: Path) -> str:
 def forget_raw_digests() -> None:
     """Starts a run with no remembered digests (pipelines.etl.run_sequence)."""
     _DIGESTS.clear()
-
-
-def list_raw_files(raw_dir: Path) -> list[Path]:
-    """The files of the raw folder, sorted by name. Hidden names are not raw data; every other entry must be a
-    regular, readable file (IngestError naming it otherwise)."""
-    raw_dir = Path(raw_dir)
-    if not raw_dir.is_dir():
-        what = "is not a folder" if raw_dir.exists() else "does not exist"
-        raise IngestError(
-            f"raw folder {raw_dir} {what}; put the NGSIM files there or run `ngsim synth --out {raw_dir}`"
-        )
-    entries = sorted(p for p in raw_dir.iterdir() if not p.name.startswith("."))
-    for p in entries:
-        require_readable_file(p)
-    return entries
-
-
-def require_readable_file(path: Path) -> None:
-    """IngestError unless ``path`` is a regular file this process can read: a folder, a device, a socket, a
-    dangling link or an unreadable file in the raw folder would otherwise drop its dataset in silence."""
-    remedy = "every entry of the raw folder must be a regular, readable NGSIM file (hidden names excepted)"
-    try:
-        mode = path.stat().st_mode  # follows a symlink to its target
-        if stat.S_ISREG(mode):
-            with open(path, "rb") as fh:
-                fh.read(1)
-            return
-    except OSError as exc:
-        raise IngestError(f"{path}: cannot be read ({exc.strerror or exc}); {remedy}") from None
-    kind = "a folder" if stat.S_ISDIR(mode) else "not a regular file"
-    raise IngestError(f"{path} is {kind}; {remedy}: move it out of the raw folder")
 
 
 def dataset_for_name(name: str) -> int:
@@ -603,16 +571,19 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
 
 
 # -- folder --------------------------------------------------------------------------------------------------
-def plan_ingest(raw_dir: Path, db_path: Path) -> IngestPlan:
-    """Lists the raw folder and sorts its files into to-parse and unchanged (same sha256 and parser version as
-    in raw.ingest_log of ``db_path``). Catches, before any parsing, a layout that is unknown and FHWA file
-    names that are not the six or that name one period twice."""
-    files = list_raw_files(raw_dir)
-    if not files:
-        raise IngestError(
-            f"raw folder {raw_dir} holds no files; expected the six NGSIM files "
-            f"({', '.join(d for _, _, d in DATASETS.values())}) or a combined CSV"
-        )
+def _rejects_allowed(entry: dict, config: EtlConfig) -> bool:
+    """Whether a logged file's rejects are within what ``config`` allows (parse_file's test, on its counts)."""
+    if entry["layout"] != "datagov-csv":
+        return entry["rows_rejected"] == 0
+    return entry["rows_rejected"] <= config.max_reject_fraction * entry["rows_read"]
+
+
+def plan_ingest(files: list[Path], db_path: Path, config: EtlConfig = EtlConfig()) -> IngestPlan:
+    """Sorts the raw folder's ``files`` (its listing, :func:`pipelines.rawfolder.list_raw_files`) into
+    to-parse and unchanged: same sha256 and parser version as in raw.ingest_log of ``db_path``, and, for the
+    combined CSV, no more rejects than ``config.max_reject_fraction`` allows now (a file loaded under a looser
+    fraction is parsed again, and refused as it would be on its first ingest). Catches, before any parsing, a
+    layout that is unknown and FHWA file names that are not the six or that name one period twice."""
     owners: dict[int, list[str]] = {}
     for p in files:
         with open(p, "rb") as fh:
@@ -627,7 +598,8 @@ def plan_ingest(raw_dir: Path, db_path: Path) -> IngestPlan:
     plan = IngestPlan(files=files, to_parse=[])
     for p in files:
         entry = log.get(p.name)
-        if entry and entry["ingest_version"] == INGEST_VERSION and entry["sha256"] == raw_file_sha256(p):
+        if (entry and entry["ingest_version"] == INGEST_VERSION and entry["sha256"] == raw_file_sha256(p)
+                and _rejects_allowed(entry, config)):
             dropped = {"unparsable (raw.rejects)": entry["rows_rejected"]} if entry["rows_rejected"] else {}
             for item in filter(None, entry["skipped_locations"].split(",")):
                 loc, n = item.rsplit(":", 1)

@@ -73,16 +73,13 @@ def _quote(name: str) -> str:
 def table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, dict]:
     """``{"schema.table": {"rows", "hash"}}`` of every base table of the connection's database (not views),
     the :data:`UNCHECKED_SCHEMAS` excepted."""
-    tables = con.execute(
-        "select schema_name, table_name from duckdb_tables() where database_name = current_database() "
-        "and not internal order by all").fetchall()
+    tables = con.execute(sql_text("queries/catalog_tables")).fetchall()
     out = {}
     for schema, table in tables:
         if schema in UNCHECKED_SCHEMAS:
             continue
-        cols = [c for (c,) in con.execute(
-            "select column_name from duckdb_columns() where database_name = current_database() and "
-            "schema_name = ? and table_name = ? order by column_index", [schema, table]).fetchall()]
+        cols = [c for (c,) in con.execute(sql_text("queries/table_columns"),
+                                          {"schema": schema, "table": table}).fetchall()]
         rows, total = con.execute(
             f"select count(*), coalesce(sum(hash({', '.join(map(_quote, cols))})::hugeint), 0)::varchar "
             f"from {_quote(schema)}.{_quote(table)}").fetchall()[0]
@@ -97,7 +94,7 @@ def file_checksums(folder: Path) -> dict[str, dict]:
 
 
 def datasets_present(con: duckdb.DuckDBPyConnection) -> list[dict]:
-    rows = con.execute("select dataset_id, count(*) from raw.trajectories group by all order by all").fetchall()
+    rows = con.execute(sql_text("queries/datasets_present")).fetchall()
     return [{"id": int(ds), "location": DATASETS[ds][0], "period": DATASETS[ds][1], "rows": int(n)}
             for ds, n in rows if ds in DATASETS]
 
@@ -129,7 +126,7 @@ def record_provenance(db_path: Path, raw_dir: Path) -> dict:
     """Writes :data:`PROVENANCE_TABLE` into the build copy ``db_path`` from raw.ingest_log and the raw folder's
     sidecar; returns the block."""
     with connect(db_path) as con:
-        files = con.execute("select source_file, sha256, size_bytes from raw.ingest_log order by 1").fetchall()
+        files = con.execute(sql_text("queries/ingested_files")).fetchall()
         block = provenance(files, read_sidecar(raw_dir))
         con.execute(sql_text(INTEGRITY_SQL[0]))
         con.execute(f"insert into {PROVENANCE_TABLE} values (?)", [json.dumps(block, sort_keys=True)])
@@ -140,13 +137,13 @@ def manifest_fields(con: duckdb.DuckDBPyConnection, staged: Path) -> dict:
     """``checksums``, ``datasets`` and ``provenance`` of a split version being published: ``con`` is the
     build copy of ngsim.duckdb (its tables final), ``staged`` the split folder with every Parquet file
     written."""
-    have = {f"{s}.{t}" for s, t in con.execute("select schema_name, table_name from duckdb_tables()").fetchall()}
+    have = {f"{s}.{t}" for s, t in con.execute(sql_text("queries/catalog_tables")).fetchall()}
     block = None
     if PROVENANCE_TABLE in have:
-        rows = con.execute(f"select provenance from {PROVENANCE_TABLE}").fetchall()
+        rows = con.execute(sql_text("queries/provenance")).fetchall()
         block = json.loads(rows[0][0]) if rows else None
     if block is None:  # a sequence that did not record it: the files, with no sidecar to vouch for them
-        files = con.execute("select source_file, sha256, size_bytes from raw.ingest_log order by 1").fetchall()
+        files = con.execute(sql_text("queries/ingested_files")).fetchall()
         block = provenance(files, None)
     return {"checksums": {"files": file_checksums(staged), "tables": table_checksums(con)},
             "datasets": datasets_present(con), "provenance": block}
@@ -364,7 +361,7 @@ def interrupted_publish(db_path: Path, manifest: dict | None) -> str | None:
         with connect(db_path, read_only=True) as con:
             if not table_exists(con, META_TABLE):
                 return None
-            rows = con.execute(f"select key from {META_TABLE} where step = ?", [PUBLISH]).fetchall()
+            rows = con.execute(sql_text("queries/step_record"), {"step": PUBLISH}).fetchall()
     except duckdb.Error:
         return None  # an unreadable file: database_problems names it
     version = rows[0][0][:DATA_VERSION_CHARS] if rows and isinstance(rows[0][0], str) else None

@@ -21,13 +21,9 @@ import duckdb
 import numpy as np
 import polars as pl
 
+from pipelines.rawfolder import IngestError
 from pipelines.stages.common import connect
 from schemas.raw import DATAGOV_HEADER, FHWA_HEADER, FREEWAY_LOCATIONS, LAYOUTS, RANGES, SOURCE_COLUMNS
-
-
-class IngestError(ValueError):
-    """A raw file that cannot be ingested; the message names the file, and where it applies the line, the
-    column and what was expected."""
 
 
 POLARS_TYPES: dict[str, pl.DataType] = {

@@ -17,16 +17,24 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 
-from numpy._core.multiarray import _set_madvise_hugepage  # numpy >= 2 (uv.lock pins it)
+import numpy as np
+
+HUGEPAGE_SWITCH = "_set_madvise_hugepage"
+"""numpy's switch of its huge-page advice (numpy._core.multiarray, numpy >= 2). It is private, and numpy is not
+pinned below 3: where it is gone, the advice stays on (slower stages on some VMs, same results) and the glibc
+tuning still applies. ``NUMPY_MADVISE_HUGEPAGE=0``, read when numpy is imported, is the public way to turn the
+advice off for a whole process (tests/reliability/test_memory.py checks the switch exists in the locked numpy)."""
 
 M_TRIM_THRESHOLD = -1  # <malloc.h>: free memory at the heap top kept up to this many bytes
 M_MMAP_MAX = -4  # <malloc.h>: blocks that may be served by mmap at once; 0 = none, all from the heap
 
 
 def tune_process_memory() -> None:
-    """Turns off numpy's huge-page advice and makes glibc's malloc keep freed blocks for reuse (the latter a
-    no-op under another C library)."""
-    _set_madvise_hugepage(False)
+    """Turns off numpy's huge-page advice (where this numpy has the switch, :data:`HUGEPAGE_SWITCH`) and makes
+    glibc's malloc keep freed blocks for reuse (a no-op under another C library)."""
+    switch = getattr(getattr(getattr(np, "_core", None), "multiarray", None), HUGEPAGE_SWITCH, None)
+    if callable(switch):
+        switch(False)
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         mallopt = libc.mallopt

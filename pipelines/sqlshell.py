@@ -39,6 +39,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from pipelines.versions import sql_text
 from schemas.warehouse import Warehouse, WarehouseError
 
 DATABASES = {"ngsim_db": "ngsim.duckdb", "eval_db": "eval.duckdb"}
@@ -187,11 +188,7 @@ class Inspector:
                     attached.append(alias)
             views: dict[tuple[str, str], str] = {}
             for alias in attached:
-                rows = con.execute(
-                    "select schema_name, table_name from duckdb_tables() where database_name = $db union all "
-                    "select schema_name, view_name from duckdb_views() where not internal and database_name = $db",
-                    {"db": alias},
-                ).fetchall()
+                rows = con.execute(sql_text("queries/attached_objects"), {"db": alias}).fetchall()
                 for schema, table in rows:
                     views.setdefault((schema, table), f"{alias}.{_quote_name(schema)}.{_quote_name(table)}")
             for (schema, table), source in views.items():

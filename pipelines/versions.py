@@ -1,7 +1,8 @@
 """Versions derived from the code, not listed: which project files a step depends on, and their hash.
 
 A step depends on its own module, on every project module that module imports (transitively, read from the
-source with :mod:`ast`, so nothing is imported), and on the SQL files it declares. Parent packages are not
+source with :mod:`ast`, so nothing is imported), on the SQL files it declares, and on every SQL file a module of
+that closure loads by a literal name (``sql_text("<schema>/<name>")``, :func:`loaded_sql`). Parent packages are not
 followed unless a module imports a name from them: ``from pipelines.stages.common import x`` depends on
 ``pipelines/stages/common.py``, not on ``pipelines/stages/__init__.py`` (which imports every stage).
 
@@ -18,6 +19,16 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PROJECT_PACKAGES = ("pipelines", "schemas")
 """Top-level packages whose modules version the data (trajmodel never runs in the ETL)."""
+SQL_DIR = REPO_ROOT / "sql"
+"""The SQL files (a wheel installs a copy beside the packages: pyproject's force-include)."""
+SQL_LOADER = "sql_text"
+"""The name of the one loader of sql/ files (:func:`sql_text`), looked for by :func:`loaded_sql`."""
+
+
+def sql_text(name: str) -> str:
+    """The text of ``sql/<name>.sql``: ``<schema>/<table>`` (the SELECT that makes the table, often a chain of
+    CTEs, or its DDL) or ``queries/<name>`` (a named query): the one loader of every SQL file."""
+    return (SQL_DIR / f"{name}.sql").read_text()
 
 
 def module_file(module: str, root: Path = REPO_ROOT) -> Path | None:
@@ -52,6 +63,20 @@ def _imported_modules(source: Path, module: str, root: Path) -> set[str]:
     return {m for m in found if module_file(m, root) is not None}
 
 
+def loaded_sql(source: Path) -> set[str]:
+    """The names of the SQL files ``source`` loads by a literal name: the first argument of every
+    ``sql_text("<schema>/<name>")`` call (a name built at run time is declared by its step instead)."""
+    names = set()
+    for node in ast.walk(ast.parse(source.read_text(), filename=str(source))):
+        if not (isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant)):
+            continue
+        func = node.func
+        called = func.id if isinstance(func, ast.Name) else func.attr if isinstance(func, ast.Attribute) else None
+        if called == SQL_LOADER and isinstance(node.args[0].value, str):
+            names.add(node.args[0].value)
+    return names
+
+
 def module_closure(module: str, root: Path = REPO_ROOT) -> list[Path]:
     """The files of ``module`` and of every project module it imports, transitively, sorted."""
     seen: dict[str, Path] = {}
@@ -69,8 +94,11 @@ def module_closure(module: str, root: Path = REPO_ROOT) -> list[Path]:
 
 
 def code_files(module: str, sql: tuple[str, ...] = (), root: Path = REPO_ROOT) -> list[Path]:
-    """What versions a step: its module's import closure and its SQL files (``sql/<name>.sql``)."""
-    return sorted({*module_closure(module, root), *(root / "sql" / f"{name}.sql" for name in sql)})
+    """What versions a step: its module's import closure, its declared SQL files ``sql`` and the SQL files
+    the closure loads by name (``sql/<name>.sql``)."""
+    closure = module_closure(module, root)
+    names = {*sql, *(n for f in closure for n in loaded_sql(f))}
+    return sorted({*closure, *(root / "sql" / f"{name}.sql" for name in names)})
 
 
 def code_hash(files: list[Path], root: Path = REPO_ROOT) -> str:

@@ -21,23 +21,12 @@ import duckdb
 
 from schemas.warehouse import Warehouse, WarehouseError
 
-RUNS_DDL = """
-create table if not exists runs (
-    run_id varchar primary key, model varchar not null, protocol varchar not null, data_version varchar,
-    data_source varchar, status varchar not null, epochs integer, epochs_done integer, n_params bigint,
-    config varchar, created_utc timestamp, finished_utc timestamp, train_seconds double,
-    final_train_loss double, final_val_loss double, device varchar, stop_reason varchar, best_val_loss double,
-    best_step bigint
-)"""
+SQL_DIR = Path(__file__).resolve().parents[1] / "sql"
+"""The project's SQL files: the repository's sql/ (a clone, an editable install), or the copy a wheel installs
+beside the packages (pyproject's force-include). trajmodel reads them itself: it imports nothing of pipelines."""
+
 # columns added after the first release: an eval.duckdb written before them gets them (NULL) on its next write
 RUNS_ADDED = {"stop_reason": "varchar", "best_val_loss": "double", "best_step": "bigint"}
-RESULTS_DDL = """
-create table if not exists results (
-    eval_id varchar not null, run_id varchar not null, model varchar not null, split varchar not null,
-    protocol varchar not null, step integer not null, horizon_s double not null, rmse_m double, rmse_ft double,
-    nll double, count bigint not null, n_samples bigint, data_version varchar, data_source varchar,
-    evaluated_utc timestamp not null
-)"""
 RUN_FIELDS = [
     "run_id", "model", "protocol", "data_version", "data_source", "status", "epochs", "epochs_done", "n_params",
     "config", "created_utc", "finished_utc", "train_seconds", "final_train_loss", "final_val_loss", "device",
@@ -51,6 +40,11 @@ RESULT_FIELDS = [
 
 class RunNotFound(WarehouseError):
     pass
+
+
+def sql_text(name: str) -> str:
+    """The text of ``sql/<name>.sql``: ``eval/<table>`` (its DDL) or ``queries/eval_<query>`` (a named query)."""
+    return (SQL_DIR / f"{name}.sql").read_text()
 
 
 def utc_now() -> datetime:
@@ -109,10 +103,10 @@ def _connect(path: Path, read_only: bool = False) -> duckdb.DuckDBPyConnection:
 
 
 def _ensure(con: duckdb.DuckDBPyConnection) -> None:
-    con.execute(RUNS_DDL)
+    con.execute(sql_text("eval/runs"))
     for col, typ in RUNS_ADDED.items():
         con.execute(f"alter table runs add column if not exists {col} {typ}")
-    con.execute(RESULTS_DDL)
+    con.execute(sql_text("eval/results"))
 
 
 def upsert_run(warehouse_dir: Path, row: dict) -> None:
@@ -141,7 +135,8 @@ def append_results(warehouse_dir: Path, rows: list[dict]) -> None:
             con.close()
 
 
-def _query(warehouse_dir: Path, sql: str, params: list | None = None) -> list[dict]:
+def _query(warehouse_dir: Path, name: str, params: dict | None = None) -> list[dict]:
+    """The rows (dicts) of the named query ``sql/queries/eval_<name>.sql``; [] before eval.duckdb has both tables."""
     wh = Warehouse(warehouse_dir)
     if not wh.eval_db_path.exists():
         return []
@@ -152,7 +147,7 @@ def _query(warehouse_dir: Path, sql: str, params: list | None = None) -> list[di
         ).fetchall()}
         if not {"runs", "results"} <= tables:
             return []
-        cur = con.execute(sql, params or [])
+        cur = con.execute(sql_text(f"queries/eval_{name}"), params or {})
         cols = [d[0] for d in cur.description]
         return [dict(zip(cols, r)) for r in cur.fetchall()]
     finally:
@@ -160,7 +155,7 @@ def _query(warehouse_dir: Path, sql: str, params: list | None = None) -> list[di
 
 
 def get_run(warehouse_dir: Path, run_id: str) -> dict:
-    rows = _query(warehouse_dir, "select * from runs where run_id = ?", [run_id])
+    rows = _query(warehouse_dir, "run", {"run_id": run_id})
     if not rows:
         raise RunNotFound(
             f"run {run_id!r} is not in {Warehouse(warehouse_dir).eval_db_path} (eval.runs); "
@@ -172,35 +167,16 @@ def get_run(warehouse_dir: Path, run_id: str) -> dict:
 
 
 def all_runs(warehouse_dir: Path) -> list[dict]:
-    return _query(warehouse_dir, "select * exclude (config) from runs order by created_utc")
+    return _query(warehouse_dir, "all_runs")
 
 
 def latest_runs(warehouse_dir: Path) -> list[dict]:
     """The latest finished run of each model name: dicts with run_id, model, protocol, data_version,
     data_source, epochs_done, n_params, created_utc, finished_utc, final_val_loss, ..., and recorded_rmse_m: the
     last-step RMSE (m) of the run's first evaluation on test (None before one)."""
-    return _query(
-        warehouse_dir,
-        """with latest as (
-               select * exclude (config) from runs where status = 'finished'
-               qualify row_number() over (partition by model order by created_utc desc, run_id desc) = 1
-           ), first_eval as (
-               select run_id, arg_min(eval_id, evaluated_utc) as eval_id from results where split = 'test' group by run_id
-           ), recorded as (
-               select r.run_id, arg_max(r.rmse_m, r.step) as recorded_rmse_m
-               from results r join first_eval using (run_id, eval_id) group by r.run_id
-           )
-           select latest.*, recorded.recorded_rmse_m from latest left join recorded using (run_id) order by model""",
-    )
+    return _query(warehouse_dir, "latest_runs")
 
 
 def latest_results(warehouse_dir: Path, split: str = "test") -> list[dict]:
     """Rows of eval.results of the latest evaluation of every run on ``split`` (one row per step)."""
-    return _query(
-        warehouse_dir,
-        """with latest as (
-               select run_id, arg_max(eval_id, evaluated_utc) as eval_id from results where split = ? group by run_id
-           )
-           select r.* from results r join latest using (run_id, eval_id) order by r.model, r.run_id, r.step""",
-        [split],
-    )
+    return _query(warehouse_dir, "latest_results", {"split": split})

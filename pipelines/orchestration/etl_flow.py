@@ -140,8 +140,8 @@ class PrefectRunner(Runner):
             future.result()    # would only end "not run, upstream failed" and the flow in an UnfinishedRun traceback
         return self._call(load_raw_files, db_path, parsed, files)  # the futures are its inputs: edges to them
 
-    def ingest(self, raw_dir: Path, db_path: Path, config: EtlConfig, key: str) -> StepResult:
-        result = ingest_step(raw_dir, db_path, config, key, parse_all=self._parse_all, load=self._load)
+    def ingest(self, files: list[Path], db_path: Path, config: EtlConfig, key: str) -> StepResult:
+        result = ingest_step(files, db_path, config, key, parse_all=self._parse_all, load=self._load)
         if result.skipped:
             return self._call(ingest_recorded, result)
         for r in result.reports:
@@ -174,13 +174,15 @@ def ngsim_etl(
     protocol: str = "reference",
     allow_partial: bool = False,
     strict: bool = False,
+    raw_files: list[str] | None = None,
 ) -> dict:
     """Raw NGSIM files in ``raw_dir`` -> the warehouse tables and Parquet splits in ``warehouse_dir``.
-    ``allow_partial`` publishes fewer than six datasets; ``strict`` refuses suspicious raw data."""
+    ``allow_partial`` publishes fewer than six datasets; ``strict`` refuses suspicious raw data; ``raw_files``:
+    the names in ``raw_dir`` when the caller listed it already (`ngsim etl`), else it is listed here."""
     quiet_expected_tracebacks()
     config = EtlConfig(max_reject_fraction=max_reject_fraction, protocol=protocol, allow_partial=allow_partial,
                        strict=strict)
-    result = run_sequence(Path(raw_dir), Path(warehouse_dir), config, PrefectRunner())
+    result = run_sequence(Path(raw_dir), Path(warehouse_dir), config, PrefectRunner(), raw_names=raw_files)
     md = report_markdown(result)
     if result.skipped:
         get_run_logger().info("skipped as unchanged (same input hashes and code): %s", ", ".join(result.skipped))
@@ -190,8 +192,10 @@ def ngsim_etl(
 
 
 def run_etl_flow(raw: Path, warehouse: Path, max_reject_fraction: float = 0.0,
-                 dask_address: str | None = None, allow_partial: bool = False, strict: bool = False) -> dict:
-    """Runs ngsim-etl in this process (its parse tasks on the Dask scheduler at ``dask_address`` if given)."""
+                 dask_address: str | None = None, allow_partial: bool = False, strict: bool = False,
+                 raw_files: list[Path] | None = None) -> dict:
+    """Runs ngsim-etl in this process (its parse tasks on the Dask scheduler at ``dask_address`` if given);
+    ``raw_files``: the raw folder's listing (:func:`pipelines.rawfolder.list_raw_files`) if the caller made it."""
     quiet_expected_tracebacks()
     runner_flow = ngsim_etl
     if dask_address:
@@ -199,7 +203,8 @@ def run_etl_flow(raw: Path, warehouse: Path, max_reject_fraction: float = 0.0,
 
         runner_flow = ngsim_etl.with_options(task_runner=DaskTaskRunner(address=dask_address))
     return runner_flow(raw_dir=str(Path(raw).resolve()), warehouse_dir=str(Path(warehouse).resolve()),
-                       max_reject_fraction=max_reject_fraction, allow_partial=allow_partial, strict=strict)
+                       max_reject_fraction=max_reject_fraction, allow_partial=allow_partial, strict=strict,
+                       raw_files=None if raw_files is None else [f.name for f in raw_files])
 
 
 def print_report(out: dict, warehouse: Path) -> None:

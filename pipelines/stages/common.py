@@ -11,19 +11,11 @@ import duckdb
 import polars as pl
 from pandera.errors import SchemaError, SchemaErrors
 
-from pipelines.versions import REPO_ROOT
-
-SQL_DIR = REPO_ROOT / "sql"
+from pipelines.versions import sql_text  # the one loader of sql/ (stdlib only, so `ngsim sql` can use it too)
 
 
 class StageError(RuntimeError):
     """A stage's input or output broke its contract; the message names the table, the rows and the rule."""
-
-
-def sql_text(name: str) -> str:
-    """The text of ``sql/<name>.sql``, ``name`` being ``<schema>/<table>`` (a SELECT, often a chain of CTEs,
-    or the DDL of the table): the one loader of every SQL file."""
-    return (SQL_DIR / f"{name}.sql").read_text()
 
 
 def connect(db_path: Path | str = ":memory:", read_only: bool = False) -> duckdb.DuckDBPyConnection:

@@ -13,6 +13,7 @@ import polars as pl
 from pipelines import etl
 from pipelines.config import EtlConfig
 from pipelines.ingest import NOMINAL_START_MS
+from pipelines.rawfolder import list_raw_files
 from pipelines.report import StageReport
 from schemas.raw import DATAGOV_HEADER, DATASETS, FHWA_HEADER, SOURCE_COLUMNS
 
@@ -126,6 +127,7 @@ def ingest(raw: Path, db: Path, config: EtlConfig = EtlConfig()) -> list[StageRe
     """The ETL's own ingest step (:func:`pipelines.etl.ingest_step`, what ``ngsim etl`` runs) on the folder
     ``raw`` into the DuckDB file ``db``, under the key a run would give it; its per-file reports, in folder
     order, then one per file removed from the folder."""
-    key = etl.step_keys(etl.input_digests(Path(raw)), config)[etl.INGEST]
-    result = etl.ingest_step(Path(raw), Path(db), config, key)
+    files = list_raw_files(Path(raw))
+    key = etl.step_keys(etl.input_digests(files), config)[etl.INGEST]
+    result = etl.ingest_step(files, Path(db), config, key)
     return [r for r in result.reports if r.stage.startswith("ingest:")]

@@ -11,6 +11,7 @@ import types
 import pytest
 
 from pipelines import etl, ingest
+from pipelines.rawfolder import list_raw_files
 from tests.ingest.helpers import download_name, sample_rows, write_txt
 
 
@@ -38,8 +39,9 @@ def test_listing_plan_and_parse_hash_each_file_once(tmp_path, counting):
     raw.mkdir()
     for ds in (1, 4):
         write_txt(raw / download_name(ds), sample_rows(ds))
-    digests = etl.input_digests(raw)  # the step keys
-    plan = ingest.plan_ingest(raw, tmp_path / "absent.duckdb")
+    files = list_raw_files(raw)  # listed once, as a run does
+    digests = etl.input_digests(files)  # the step keys
+    plan = ingest.plan_ingest(files, tmp_path / "absent.duckdb")
     parsed = ingest.parse_files(plan.to_parse, tmp_path / "work")
     assert counting.made == 2
     assert [[p.source_file, p.sha256] for p in parsed] == digests

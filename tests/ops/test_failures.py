@@ -8,6 +8,7 @@ import subprocess
 import pytest
 
 from schemas.warehouse import Warehouse
+from tests.ingest.helpers import download_name, sample_rows, write_txt
 from tests.ops.helpers import free_port, ngsim, ops_env
 
 
@@ -19,6 +20,7 @@ def test_an_unreachable_prefect_server_is_named(tmp_path):
     dead = f"http://127.0.0.1:{free_port()}/api"
     env = dict(ops_env(dead, tmp_path / "home"), NGSIM_PREFECT_CONNECT_TIMEOUT_S="3")
     (tmp_path / "raw").mkdir()
+    write_txt(tmp_path / "raw" / download_name(1), sample_rows(1))  # a raw folder that passes its check
     for args in (["etl", "--raw", str(tmp_path / "raw"), "--warehouse", str(tmp_path / "wh")],
                  ["serve", "--raw", str(tmp_path / "raw"), "--warehouse", str(tmp_path / "wh")]):
         res = _run(args, env)
@@ -28,12 +30,19 @@ def test_an_unreachable_prefect_server_is_named(tmp_path):
         assert "Traceback" not in res.stderr
 
 
-def test_a_missing_raw_folder_is_named(tmp_path):
-    res = _run(["etl", "--raw", str(tmp_path / "nope"), "--warehouse", str(tmp_path / "wh")],
-               ops_env(None, tmp_path / "home"))
-    assert res.returncode == 1
-    assert f"raw folder {tmp_path / 'nope'} does not exist" in res.stderr.replace("\n", "")
-    assert "Traceback" not in res.stderr
+def test_a_missing_or_empty_raw_folder_is_named_and_no_server_is_started(tmp_path):
+    """The raw folder is listed before anything starts: no Prefect server is launched (its home and log would
+    be under the warehouse) and the one error comes at once."""
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / ".hidden").write_text("not raw data")
+    for raw, says in (("nope", "does not exist"), ("empty", "holds no files")):
+        res = _run(["etl", "--raw", str(tmp_path / raw), "--warehouse", str(tmp_path / "wh")],
+                   ops_env(None, tmp_path / "home"))
+        assert res.returncode == 1
+        assert f"raw folder {tmp_path / raw} {says}" in res.stderr.replace("\n", "")
+        assert res.stderr.count("error:") == 1 and "Traceback" not in res.stderr
+        assert "Prefect server" not in res.stderr
+        assert not (tmp_path / "wh" / ".prefect").exists(), "a Prefect server was launched"
 
 
 @pytest.mark.slow

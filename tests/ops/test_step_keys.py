@@ -11,6 +11,7 @@ import pytest
 from pipelines.config import EtlConfig
 from pipelines.etl import INGEST, PUBLISH, EtlBusy, run_sequence, step_code, step_keys
 from pipelines.stages import STAGES
+from pipelines.versions import loaded_sql
 from schemas.warehouse import Warehouse
 from tests.ops.helpers import REPO, split_contents, table_contents
 
@@ -85,7 +86,14 @@ def test_every_code_file_of_a_step_reruns_it_and_every_later_one(tmp_path):
         assert stage.module.replace(".", "/") + ".py" in rel[stage.name]
         assert {f"sql/{s}.sql" for s in stage.sql} <= rel[stage.name]
     every_sql = {str(p.relative_to(root)) for p in (root / "sql").rglob("*.sql")}
-    assert every_sql - {"sql/meta/step_keys.sql"} <= set().union(*rel.values())
+    not_etl = {"sql/meta/step_keys.sql"}  # written by the sequence itself
+    not_etl |= {str(p.relative_to(root)) for p in (root / "sql").rglob("*.sql")
+                if p.parent.name == "eval" or p.name.startswith("eval_")}  # trajmodel's eval.duckdb
+    not_etl |= {f"sql/{n}.sql" for n in loaded_sql(root / "pipelines" / "sqlshell.py")}  # `ngsim sql` only
+    assert every_sql - not_etl <= set().union(*rel.values())
+    # named queries a module loads (sql/queries/) version the steps whose code runs them
+    assert {"sql/queries/datasets_present.sql", "sql/queries/ingested_files.sql"} <= rel[INGEST]
+    assert {"sql/queries/table_columns.sql", "sql/queries/provenance.sql"} <= rel[PUBLISH]
     for path in sorted({p for files in code.values() for p in files}):
         first = next(i for i, name in enumerate(ALL_STEPS) if path in code[name])
         original = path.read_text()
