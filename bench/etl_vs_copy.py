@@ -5,7 +5,9 @@ DuckDB typed CSV -> Parquet copy of the same raw files, measured in the same run
 
 Six simulator files of ``--minutes`` each (NGSIM files are 15 min) are generated once into ``--raw`` (not
 timed). Each measured step runs in its own child process so that its peak RSS is its own; the copy runs before
-and after the ETL and their mean is the baseline. Goal (issue 11): ETL + export <= 2x the copy, peak RSS <= 6 GB.
+and after the ETL and their mean is the baseline. Last, the ETL runs again on the same files and warehouse with
+nothing changed (its time, the steps skipped, and whether ngsim.duckdb was rewritten are printed).
+Goal (issue 11): ETL + export <= 2x the copy, peak RSS <= 6 GB.
 The 1-minute load average is printed before and after (the machine is shared).
 
 Last measured (2 cores, `flock /work/coord/timing.lock .venv/bin/python bench/etl_vs_copy.py --minutes 15`,
@@ -78,6 +80,23 @@ print(json.dumps({{"etl_s": t1 - t0, "export_s": t2 - t1, "rss_kb": resource.get
                   "reports": [(r.stage, r.rows_out, round(r.duration_s, 2)) for r in reports]}}))
 """
 
+RERUN_SCRIPT = r"""
+import json, sys, time
+from pathlib import Path
+sys.path.insert(0, {repo!r})
+from pipelines.etl import run_sequence
+from pipelines.config import EtlConfig
+db = Path({wh!r}) / "ngsim.duckdb"
+before = db.stat().st_mtime_ns, db.stat().st_ino
+t0 = time.perf_counter()
+result = run_sequence(Path({raw!r}), Path({wh!r}), EtlConfig())
+t1 = time.perf_counter()
+import resource
+print(json.dumps({{"seconds": t1 - t0, "skipped": result.skipped, "steps": [s.name for s in result.steps],
+                  "db_rewritten": (db.stat().st_mtime_ns, db.stat().st_ino) != before,
+                  "rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
+"""
+
 
 def child(code: str) -> tuple[dict, float, float]:
     """Runs ``code`` in a fresh interpreter; returns its last JSON line, wall seconds and its own peak RSS (GB,
@@ -121,6 +140,8 @@ def main() -> None:
         etl, etl_wall, etl_rss = child(ETL_SCRIPT.format(repo=str(REPO), raw=str(raw), wh=str(work / "wh")))
         copy2, copy2_wall, _ = child(COPY_SCRIPT.format(repo=str(REPO), files=files,
                                                         out=str(work / "copy2.parquet"), fmt=args.format))
+        # the same ETL again with nothing changed: every step skipped, the published files left as they are
+        rerun, _, _ = child(RERUN_SCRIPT.format(repo=str(REPO), raw=str(raw), wh=str(work / "wh")))
         copy_s = (copy1["seconds"] + copy2["seconds"]) / 2
         total = etl["etl_s"] + etl["export_s"]
         mats = {p.name: p.stat().st_size / 1e6 for p in (work / "wh" / "mat").glob("*.mat")}
@@ -132,6 +153,10 @@ def main() -> None:
         print("  stage reports (stage, rows out, s):")
         for stage, rows, secs in etl["reports"]:
             print(f"    {stage:40s} {rows:>12,} {secs:>8.2f}")
+        step_sum = sum(secs for stage, _, secs in etl["reports"] if not stage.startswith("ingest:"))
+        print(f"  sum of the non-ingest steps {step_sum:.1f} s (the ingest files' parse times overlap, two at a time)")
+        print(f"re-run with nothing changed: {rerun['seconds']:.1f} s, {len(rerun['skipped'])} of "
+              f"{len(rerun['steps'])} steps skipped, ngsim.duckdb rewritten: {rerun['db_rewritten']}")
         print("  .mat sizes (MB): " + ", ".join(f"{k} {v:,.1f}" for k, v in sorted(mats.items())))
         ratio = total / copy_s
         print(f"RATIO (ETL + export) / copy = {ratio:.2f}  [goal <= 2]")

@@ -24,47 +24,20 @@ from pathlib import Path
 
 from pipelines.layouts import IngestError
 from pipelines.report import StageReport
-from pipelines.stages.common import connect
+from pipelines.stages.common import connect, sql_text
 
 REUSE_GAP_FRAMES = 100
 """A vehicle absent for more than this many frames (10 s) and back under the same id is another vehicle."""
 EXAMPLES = 3
 STAGE = "audit raw data"
 
-_KEY_COLUMNS = ("dataset_id", "vehicle_id", "frame_id")
-_CONTENT_COLUMNS = ("total_frames", "global_time", "local_x", "local_y", "global_x", "global_y", "v_length",
-                    "v_width", "v_class", "v_vel", "v_acc", "lane_id", "preceding", "following", "space_headway",
-                    "time_headway")
-
-# Each query yields one row per finding: (source_file, line_number) of its first row, in file order.
-QUERIES: dict[str, str] = {
-    "conflicting rows on one (dataset, vehicle, frame)": f"""
-        with repeated as (
-            select {', '.join(_KEY_COLUMNS)} from raw.trajectories group by all having count(*) > 1)
-        select min(source_file), min(line_number) from raw.trajectories join repeated using ({', '.join(_KEY_COLUMNS)})
-        group by {', '.join(_KEY_COLUMNS)} having count(distinct hash({', '.join(_CONTENT_COLUMNS)})) > 1""",
-    f"vehicle id reused in one file (frames jump by > {REUSE_GAP_FRAMES})": f"""
-        with steps as (
-            select source_file, line_number,
-                   frame_id - lag(frame_id) over (partition by dataset_id, vehicle_id order by frame_id) as step
-            from raw.trajectories)
-        select source_file, line_number from steps where step > {REUSE_GAP_FRAMES}""",
-    f"frame gap inside a track (2..{REUSE_GAP_FRAMES} frames)": f"""
-        with steps as (
-            select source_file, line_number,
-                   frame_id - lag(frame_id) over (partition by dataset_id, vehicle_id order by frame_id) as step
-            from raw.trajectories)
-        select source_file, line_number from steps where step between 2 and {REUSE_GAP_FRAMES}""",
-    "overlapping vehicles (same frame and lane)": """
-        with ahead as (
-            select source_file, line_number, vehicle_id, local_y,
-                   lead(vehicle_id) over w as next_id,
-                   lead(local_y) over w - lead(v_length) over w as next_rear
-            from raw.trajectories
-            window w as (partition by dataset_id, frame_id, lane_id order by local_y, vehicle_id))
-        select source_file, line_number from ahead
-        where next_id is not null and next_id <> vehicle_id and local_y > next_rear""",
+KINDS: dict[str, str] = {
+    "conflict": "conflicting rows on one (dataset, vehicle, frame)",
+    "reuse": f"vehicle id reused in one file (frames jump by > {REUSE_GAP_FRAMES})",
+    "gap": f"frame gap inside a track (2..{REUSE_GAP_FRAMES} frames)",
+    "overlap": "overlapping vehicles (same frame and lane)",
 }
+"""The query's kind codes and how reports name them, in report order."""
 
 
 class SuspiciousData(IngestError):
@@ -105,16 +78,15 @@ class AuditResult:
 
 
 def audit_database(db_path: Path, examples: int = EXAMPLES) -> AuditResult:
-    """Counts each kind of suspicious raw data in raw.trajectories of ``db_path`` (read only)."""
+    """Counts each kind of suspicious raw data in raw.trajectories of ``db_path`` (read only), all four in
+    one query (sql/queries/audit_findings.sql) that sorts the rows twice, once per window order."""
     t0 = time.perf_counter()
     with connect(db_path, read_only=True) as con:
         rows = con.sql("select count(*) from raw.trajectories").fetchall()[0][0]
-        findings = []
-        for kind, query in QUERIES.items():
-            first = con.sql(f"select count(*) over () as n, * from ({query}) order by all limit {int(examples)}"
-                            ).fetchall()
-            count = first[0][0] if first else 0
-            findings.append(Finding(kind, int(count), [f"{f}:{line}" for _, f, line in first]))
+        found = {kind: (count, first) for kind, count, first in con.execute(
+            sql_text("queries/audit_findings"), {"reuse_gap": REUSE_GAP_FRAMES, "examples": int(examples)}).fetchall()}
+    findings = [Finding(name, int(found.get(kind, (0, []))[0]), list(found.get(kind, (0, []))[1]))
+                for kind, name in KINDS.items()]
     return AuditResult(int(rows), findings, time.perf_counter() - t0)
 
 

@@ -16,6 +16,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import duckdb
+import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
@@ -34,9 +35,40 @@ PUBLISH_SQL = ("splits/tracks",)
 
 
 def _samples_of(con: duckdb.DuckDBPyConnection, dataset: int) -> pl.DataFrame:
-    """The samples of one dataset (the view splits.samples), in split and then raw-file order."""
-    return con.sql(f"select * from splits.samples where dataset_id = {int(dataset)}").pl().sort(
-        "split", "line_number")
+    """The samples of one dataset: the rows of the view splits.samples (sql/splits/samples.sql), in raw-file
+    order (line_number; the files are then cut by split).
+
+    The view joins splits.sample_rows with the maneuvers and the grid on (dataset_id, line_number), which has
+    DuckDB build a hash table of the 43-column grid and Polars re-sort the 47-column result. Here the three
+    tables are read as they are and the labels and grid ids of each sample row are gathered by its
+    line_number (unique within a dataset): the same rows, in about half the time (tests/stages/test_outputs.py
+    compares the two)."""
+    where = f"dataset_id = {int(dataset)}"
+    rows = con.sql(f"select * from splits.sample_rows where {where}").pl().sort("line_number")
+    lines = rows["line_number"].to_numpy()
+    labels = con.sql(f'select line_number, "lateral", longitudinal from features.maneuvers where {where}').pl()
+    grid = con.sql(f"select line_number, columns('^grid_\\d\\d$') from features.neighbour_grid where {where}").pl()
+    return pl.concat([
+        rows.drop("line_number"),
+        labels.drop("line_number")[_positions(labels, lines, "features.maneuvers", dataset)],
+        grid.drop("line_number")[_positions(grid, lines, "features.neighbour_grid", dataset)],
+        rows.select("line_number"),
+    ], how="horizontal")
+
+
+def _positions(table: pl.DataFrame, lines: np.ndarray, name: str, dataset: int) -> pl.Series:
+    """The row of ``table`` (one dataset's rows of ``name``) holding each of ``lines``; StageError naming the
+    first line it lacks."""
+    have = table["line_number"].to_numpy()
+    top = int(max(have.max(initial=0), lines.max(initial=0))) + 1
+    row_of = np.full(top, -1, dtype=np.int64)
+    row_of[have] = np.arange(have.size, dtype=np.int64)
+    rows = row_of[lines]
+    if rows.size and rows.min() < 0:
+        missing = int(lines[np.argmax(rows < 0)])
+        raise StageError(f"{name} has no row for dataset {dataset}, line {missing}, a row of splits.sample_rows; "
+                         "run the stages in order")
+    return pl.Series(rows)
 
 
 def _tracks_of(con: duckdb.DuckDBPyConnection, dataset: int, vehicles: pl.DataFrame) -> pl.DataFrame:
@@ -129,7 +161,8 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
     files, so the memory held is one dataset's rows and nothing is read back."""
     timer = Timer()
     with connect(db_path) as con:
-        for table in ("splits.samples", "splits.sample_rows", "splits.vehicles", "staging.trajectories"):
+        for table in ("splits.samples", "splits.sample_rows", "splits.vehicles", "staging.trajectories",
+                      "features.maneuvers", "features.neighbour_grid"):
             require_table(con, table, "publish")
         staged = warehouse.build_dir / f"splits-{version}"
         if staged.exists():

@@ -72,3 +72,18 @@ def test_checksums_and_a_new_run_hash_the_file_again(tmp_path, counting):
     ingest.forget_raw_digests()  # what every run_sequence does first
     ingest.raw_file_sha256(path)
     assert counting.made == 3
+
+
+def test_prefetch_hashes_each_file_once_on_threads_and_leaves_errors_to_the_listing(tmp_path, counting):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for ds in (1, 2, 4):
+        write_txt(raw / download_name(ds), sample_rows(ds))
+    files = list_raw_files(raw)
+    gone = raw / "vanished.txt"  # listed, then removed before the hashing: no error from the prefetch itself
+    ingest.prefetch_raw_digests([*files, gone])
+    assert counting.made == 3
+    assert [ingest.raw_file_sha256(f) for f in files] == [hashlib.sha256(f.read_bytes()).hexdigest() for f in files]
+    assert counting.made == 3  # served from the memo
+    with pytest.raises(OSError):
+        ingest.raw_file_sha256(gone)

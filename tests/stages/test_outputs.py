@@ -77,6 +77,24 @@ def test_layout_types_and_manifest(published):
         con.close()
 
 
+def test_samples_files_hold_the_view_rows_in_line_order(published):
+    """publish gathers the labels and grid by line_number instead of reading the view splits.samples: each
+    split's samples.parquet must be exactly the view's rows of that split, in (dataset, line_number) order."""
+    wh, _ = published
+    folder = wh.current_splits()
+    con = wh.connect_read_only()
+    try:
+        columns = ", ".join(f'"{c}"' for c in SAMPLE_COLUMNS)
+        for split in ("train", "val", "test"):
+            view = con.sql(f"select {columns} from splits.samples where split = $split "
+                           "order by dataset_id, line_number", params={"split": split}).pl()
+            written = pl.read_parquet(folder / split / "samples.parquet")
+            assert view.height > 0
+            assert written.equals(view)
+    finally:
+        con.close()
+
+
 def test_rerun_gives_equal_tables_and_version(published, tmp_path):
     wh, rows = published
     again = _build(tmp_path / "again", rows)
