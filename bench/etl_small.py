@@ -1,12 +1,15 @@
 """`ngsim etl` on six small files (about 64,000 rows in all), wall clock from the command line, the start of
 its own local Prefect server included: the bound is 30 s on a quiet 2-core machine.
 
-    .venv/bin/python bench/etl_small.py [--rows 64000] [--minutes 0.25] [--seed 3] [--runs 1]
+    .venv/bin/python bench/etl_small.py [--rows 64000] [--minutes 0.25] [--seed 3] [--runs 2]
 
 The six simulator files (``--minutes`` each, every n-th vehicle kept, n chosen for about ``--rows`` data lines
 in all, as the ops tests' fixture) are written once (not timed). Each run is ``ngsim etl`` into a fresh warehouse, in a fresh PREFECT_HOME with no
-PREFECT_API_URL, so it starts (and stops) its own server. Printed: rows, wall seconds per run, the server's own
-start time as ngsim reports it, and the 1-minute load average before and after (the machine is shared).
+PREFECT_API_URL, so it starts (and stops) its own server. The user cache (XDG_CACHE_HOME) is a fresh folder of
+the bench: run 1 is a machine's first run (its server migrates a fresh database and saves it as the template,
+pipelines/orchestration/launch.py), later runs are a fresh warehouse on a machine that ran ngsim before (their
+database starts from the template). Printed: rows, wall seconds per run, the server's own start time as ngsim
+reports it, whether a template was there, and the 1-minute load average before and after (the machine is shared).
 
 Last measured (2 cores, `flock /work/coord/timing.lock .venv/bin/python bench/etl_small.py --runs 2`, 62,391
 data lines):
@@ -59,7 +62,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=0.25)
     ap.add_argument("--rows", type=int, default=64_000)
     ap.add_argument("--seed", type=int, default=3)
-    ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--runs", type=int, default=2)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="etl-small-") as tmp:
         raw = Path(tmp) / "raw"
@@ -69,6 +72,8 @@ def main() -> None:
             wh, home = Path(tmp) / f"wh{run}", Path(tmp) / f"prefect-home{run}"
             env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_PROFILE")}
             env["PREFECT_HOME"] = str(home)
+            env["XDG_CACHE_HOME"] = str(Path(tmp) / "cache")
+            template = any((Path(tmp) / "cache").rglob("prefect-*.db"))
             load_before = os.getloadavg()[0]
             t0 = time.perf_counter()
             res = subprocess.run([str(NGSIM), "etl", "--raw", str(raw), "--warehouse", str(wh)], env=env,
@@ -77,7 +82,8 @@ def main() -> None:
             if res.returncode != 0:
                 raise SystemExit(f"ngsim etl failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}")
             ready = re.search(r"local Prefect server ready after (\d+) s", res.stderr)
-            print(f"run {run}: ngsim etl {wall:.1f} s wall (server start {ready.group(1) if ready else '?'} s), "
+            print(f"run {run}: ngsim etl {wall:.1f} s wall (server start {ready.group(1) if ready else '?'} s, "
+                  f"{'database from the template' if template else 'fresh database migrated'}), "
                   f"load average {load_before:.2f} before, {os.getloadavg()[0]:.2f} after, {os.cpu_count()} cores")
 
 

@@ -6,6 +6,14 @@ imports Prefect and the pipeline while it starts: on 2 cores both proceed at onc
 used is decided afterwards by :func:`pipelines.orchestration.server.prefect_api`, from Prefect's own settings
 (the user's ``PREFECT_API_URL`` or profile first); a launched server that is not used is stopped there.
 This module imports nothing from Prefect, so that the launch costs no import time.
+
+What a server for one run does not need is not started (:data:`RUN_SERVER_SETTINGS`: no UI, no block
+registration, none of the scheduling and clean-up services; a long-lived `ngsim serve` server keeps them all),
+and its SQLite database need not be migrated from nothing: a fresh database takes about as long to migrate as
+the server takes to import (6 CPU-seconds each on the 2-core VM). The first run server with a fresh database
+saves it, migrated and still empty, as a template in the user's cache (:func:`template_db`, one per Prefect
+version); a later fresh warehouse starts from a copy, and Prefect's own migrations then have nothing or little
+left to do.
 """
 
 from __future__ import annotations
@@ -14,16 +22,31 @@ import ctypes
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
 import tomllib
 import urllib.request
 from dataclasses import dataclass
+from importlib.metadata import version as package_version
 from pathlib import Path
 
 SERVE_URL_FILE = "ngsim-serve.url"
 """Written into ``<warehouse>/.prefect`` by `ngsim serve` while its local server runs, so `ngsim etl` uses it."""
+DB_NAME = "prefect.db"
+"""The server's SQLite database in its PREFECT_HOME (Prefect's default connection URL)."""
+DB_URL_SETTINGS = ("PREFECT_API_DATABASE_CONNECTION_URL", "PREFECT_SERVER_DATABASE_CONNECTION_URL")
+"""A database named by one of these is the user's: no template is copied into it or made from it."""
+RUN_SERVER_SETTINGS = {
+    "PREFECT_SERVER_UI_ENABLED": "false",
+    "PREFECT_SERVER_REGISTER_BLOCKS_ON_START": "false",  # the flows use no blocks; `ngsim serve` registers them
+    **{f"PREFECT_SERVER_SERVICES_{name}_ENABLED": "false" for name in (
+        "SCHEDULER", "LATE_RUNS", "FOREMAN", "REPOSSESSOR", "PAUSE_EXPIRATIONS", "CANCELLATION_CLEANUP",
+        "CLEANUP_RECONCILER", "TRIGGERS")},
+}
+"""The settings of a server that lives for one in-process flow run (`ngsim etl`, `ngsim demo`): it records the
+run (API, events, task runs) and nothing else."""
 
 
 @dataclass
@@ -37,6 +60,8 @@ class LocalServer:
     """Its PREFECT_HOME: the SQLite database and ``server.log``."""
     launched_at: float
     """``time.monotonic()`` at launch."""
+    save_template: bool = False
+    """Its database was fresh and no template exists yet: :func:`save_template_db` once it answers."""
 
     @property
     def log_path(self) -> Path:
@@ -70,23 +95,82 @@ def _die_with_parent() -> None:
         pass
 
 
-def launch(home: Path, port: int | None = None) -> LocalServer:
+def template_db() -> Path:
+    """Where the migrated, empty database of this Prefect version is kept: the user's cache folder
+    (``$XDG_CACHE_HOME``, default ``~/.cache``)."""
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache").expanduser()
+    return cache / "ngsim-warehouse" / f"prefect-{package_version('prefect')}.db"
+
+
+def _copy_db(source: Path, target: Path) -> None:
+    """A consistent copy of the SQLite database ``source`` (SQLite's backup API, so a live one is fine) as one
+    file ``target`` in rollback-journal mode (Prefect sets its own journal mode when it opens it)."""
+    src = sqlite3.connect(f"file:{source}?mode=ro", uri=True)
+    try:
+        dst = sqlite3.connect(target)
+        try:
+            src.backup(dst)
+            dst.execute("pragma journal_mode = delete")
+        finally:
+            dst.close()
+    finally:
+        src.close()
+
+
+def _from_template(db: Path) -> bool:
+    """Puts a copy of the template at ``db`` (a fresh home); False when there is no usable template. The copy
+    is made with SQLite's backup API into a temporary name and renamed, so ``db`` is whole or absent."""
+    template = template_db()
+    if not template.is_file():
+        return False
+    tmp = db.with_name(f"{db.name}.{os.getpid()}.tmp")
+    try:
+        _copy_db(template, tmp)
+        os.replace(tmp, db)
+        return True
+    except (OSError, sqlite3.Error):
+        tmp.unlink(missing_ok=True)
+        return False  # an unreadable template: the server migrates its database itself
+
+
+def save_template_db(server: LocalServer) -> None:
+    """Saves ``server``'s database, migrated and still empty (it has just answered, nothing has run on it), as
+    the template; best effort: a cache that cannot be written only costs the next fresh warehouse its
+    migrations."""
+    template = template_db()
+    tmp = template.with_name(f"{template.name}.{os.getpid()}.tmp")
+    try:
+        template.parent.mkdir(parents=True, exist_ok=True)
+        _copy_db(server.home / DB_NAME, tmp)
+        os.replace(tmp, template)
+    except (OSError, sqlite3.Error):
+        tmp.unlink(missing_ok=True)
+
+
+def launch(home: Path, port: int | None = None, for_one_run: bool = False) -> LocalServer:
     """Starts `prefect server start` on 127.0.0.1 (a free port unless ``port``) with its SQLite database and
     log in ``home``; returns at once. The server ignores the caller's PREFECT_API_URL and profile: it is a
-    server, not a client."""
+    server, not a client. ``for_one_run``: a server for one in-process flow run (:data:`RUN_SERVER_SETTINGS`),
+    whose fresh database starts from the template (:func:`template_db`) when there is one."""
     port = port or free_port()
     home = Path(home)
     home.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false")
     env.pop("PREFECT_API_URL", None)
     env.pop("PREFECT_PROFILE", None)
+    save = False
+    if for_one_run:
+        env.update(RUN_SERVER_SETTINGS)
+        db = home / DB_NAME
+        if not db.exists() and not any(os.environ.get(k) for k in DB_URL_SETTINGS):
+            save = not _from_template(db)
     prefect_bin = Path(sys.executable).with_name("prefect")
     cmd = [str(prefect_bin) if prefect_bin.exists() else "prefect", "server", "start",
            "--host", "127.0.0.1", "--port", str(port)]
     with open(home / "server.log", "ab") as log:
         proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True, preexec_fn=_die_with_parent)
-    return LocalServer(proc, f"http://127.0.0.1:{port}/api", home, time.monotonic())
+    return LocalServer(proc, f"http://127.0.0.1:{port}/api", home, time.monotonic(), save_template=save)
 
 
 def serve_url(warehouse_dir: Path) -> str | None:
@@ -122,7 +206,7 @@ def launch_early(warehouse_dir: Path) -> LocalServer | None:
     (Prefect's settings are read later and may still stop it, e.g. for a ``prefect.toml`` that names an API)."""
     if os.environ.get("PREFECT_API_URL") or profile_api_url() or serve_url(warehouse_dir):
         return None
-    return launch(local_home(warehouse_dir))
+    return launch(local_home(warehouse_dir), for_one_run=True)
 
 
 def stop_process(proc: subprocess.Popen, grace_s: float = 20.0) -> None:

@@ -37,6 +37,7 @@ from pipelines.orchestration.launch import (  # SERVE_URL_FILE and free_port: al
     free_port,
     launch,
     local_home,
+    save_template_db,
     serve_url,
     stop_process,
 )
@@ -91,10 +92,11 @@ def _seconds(env: str, default: float) -> float:
 
 
 def start_server(home: Path, say: Callable[[str], None], port: int | None = None,
-                 launched: LocalServer | None = None) -> tuple[subprocess.Popen, str]:
+                 launched: LocalServer | None = None, for_one_run: bool = False) -> tuple[subprocess.Popen, str]:
     """Starts `prefect server start` on 127.0.0.1 with its SQLite database in ``home`` (or adopts ``launched``,
-    one started already by :func:`pipelines.orchestration.launch.launch`); waits until it is healthy."""
-    server = launched or launch(home, port)
+    one started already by :func:`pipelines.orchestration.launch.launch`); waits until it is healthy.
+    ``for_one_run``: a server for one in-process flow run (launch's settings and database template)."""
+    server = launched or launch(home, port, for_one_run=for_one_run)
     limit = _seconds(START_TIMEOUT_ENV, START_TIMEOUT_S)
     say(f"starting a local Prefect server on {server.url} (SQLite in {server.home}, log {server.log_path}); "
         f"waiting up to {limit:.0f} s for it to answer ...")
@@ -116,6 +118,8 @@ def start_server(home: Path, say: Callable[[str], None], port: int | None = None
         stop_process(proc)
         raise
     say(f"local Prefect server ready after {time.monotonic() - server.launched_at:.0f} s")
+    if server.save_template:
+        save_template_db(server)  # migrated, nothing run on it yet: the next fresh warehouse starts from it
     return proc, server.url
 
 
@@ -165,7 +169,7 @@ def prefect_api(warehouse_dir: Path, say: Callable[[str], None],
         return
     proc = None
     if url is None:
-        proc, url = start_server(local_home(warehouse_dir), say, launched=launched)
+        proc, url = start_server(local_home(warehouse_dir), say, launched=launched, for_one_run=True)
     use_api(url)
     try:
         yield url

@@ -3,8 +3,10 @@ user's Prefect configuration still decides: a launched server that is not used i
 
 from __future__ import annotations
 
+import sqlite3
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
@@ -69,3 +71,89 @@ def test_a_launched_server_that_dies_is_named_with_its_log(tmp_path, monkeypatch
     with pytest.raises(WarehouseError, match=r"exited with code 1; its log .* ends with:\nboom"):
         server.start_server(tmp_path, said.append, launched=dead)
     assert said[0].startswith(f"starting a local Prefect server on {dead.url}")
+
+
+def _db(path, rows: int = 3) -> None:
+    """A small SQLite database in WAL mode, as Prefect keeps its own."""
+    con = sqlite3.connect(path)
+    con.execute("pragma journal_mode = wal")
+    con.execute("create table t (n integer)")
+    con.executemany("insert into t values (?)", [(i,) for i in range(rows)])
+    con.commit()
+    con.close()
+
+
+def _rows(path) -> list[tuple]:
+    con = sqlite3.connect(path)
+    try:
+        return con.execute("select n from t order by n").fetchall()
+    finally:
+        con.close()
+
+
+def _environ(pid: int) -> dict[str, str]:
+    raw = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    return dict(item.decode().split("=", 1) for item in raw if b"=" in item)
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    for name in launch.DB_URL_SETTINGS:
+        monkeypatch.delenv(name, raising=False)
+    return tmp_path / "cache"
+
+
+def test_a_run_server_starts_trimmed_from_the_template_and_a_fresh_one_saves_it(tmp_path, cache):
+    first = launch.launch(tmp_path / "home1", for_one_run=True)  # no template yet: it will save one
+    try:
+        assert first.save_template and not (first.home / launch.DB_NAME).exists()
+        env = _environ(first.proc.pid)
+        assert {k: env.get(k) for k in launch.RUN_SERVER_SETTINGS} == launch.RUN_SERVER_SETTINGS
+    finally:
+        launch.stop_process(first.proc)
+    _db(first.home / launch.DB_NAME)  # what the server leaves once it has migrated its database
+    launch.save_template_db(first)
+    template = launch.template_db()
+    assert template.parent.parent == cache and _rows(template) == [(0,), (1,), (2,)]
+    assert sorted(p.name for p in template.parent.iterdir()) == [template.name]  # one file, no -wal left
+    second = launch.launch(tmp_path / "home2", for_one_run=True)
+    try:
+        assert not second.save_template
+        assert _rows(second.home / launch.DB_NAME) == [(0,), (1,), (2,)]  # copied before the server started
+    finally:
+        launch.stop_process(second.proc)
+
+
+def test_no_template_for_a_used_database_the_users_database_or_ngsim_serve(tmp_path, cache, monkeypatch):
+    _db(tmp_path / "t.db", rows=1)
+    launch.template_db().parent.mkdir(parents=True)
+    launch._copy_db(tmp_path / "t.db", launch.template_db())
+
+    def launched(home: str, for_one_run: bool = True) -> tuple[launch.LocalServer, dict]:
+        server = launch.launch(tmp_path / home, for_one_run=for_one_run)
+        try:
+            return server, _environ(server.proc.pid)
+        finally:
+            launch.stop_process(server.proc)
+
+    (tmp_path / "used").mkdir()
+    _db(tmp_path / "used" / launch.DB_NAME, rows=5)  # a warehouse whose server ran before: kept as it is
+    used, _ = launched("used")
+    assert not used.save_template and _rows(used.home / launch.DB_NAME) == [(i,) for i in range(5)]
+    serve, env = launched("serve", for_one_run=False)  # `ngsim serve`: every service, its own migrations
+    assert not serve.save_template and not (serve.home / launch.DB_NAME).exists()
+    assert not set(launch.RUN_SERVER_SETTINGS) & set(env)
+    monkeypatch.setenv(launch.DB_URL_SETTINGS[0], f"sqlite+aiosqlite:///{tmp_path / 'mine.db'}")
+    users, _ = launched("users-db")
+    assert not users.save_template and not (users.home / launch.DB_NAME).exists()
+
+
+@pytest.mark.slow
+def test_a_server_from_the_template_answers(tmp_path, cache):
+    """Prefect takes the copy: a first run server saves the template once it answers, a second starts on a copy."""
+    for home in ("home1", "home2"):
+        proc, _ = server.start_server(tmp_path / home, lambda line: None, for_one_run=True)
+        launch.stop_process(proc)
+        assert launch.template_db().is_file()
+    assert (tmp_path / "home2" / launch.DB_NAME).is_file()
