@@ -28,7 +28,8 @@ from pipelines import audit, integrity
 from pipelines.config import EtlConfig
 from pipelines.integrity import DATA_VERSION_CHARS, INTEGRITY_SQL, META_TABLE, PUBLISH
 from pipelines.ingest import (
-    RAW_SQL, ParsedFile, forget_raw_digests, load_parsed, parse_files, plan_ingest, raw_file_sha256,
+    RAW_SQL, ParsedFile, forget_raw_digests, load_parsed, parse_files, plan_ingest, prefetch_raw_digests,
+    raw_file_sha256,
 )
 from pipelines.memory import tune_process_memory
 from pipelines.publish import PUBLISH_SQL, publish_outputs
@@ -207,6 +208,7 @@ class Runner:
 def input_digests(files: list[Path]) -> list[list[str]]:
     """[file name, sha256] of every raw file of the listing, in its order (IngestError for one that went away
     or became unreadable since it was listed)."""
+    prefetch_raw_digests(files)  # hashed on all cores at once; the loop below reads the memo
     digests = []
     for f in files:
         try:
