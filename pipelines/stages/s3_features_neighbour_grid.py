@@ -7,9 +7,9 @@ exactly), column ``lane * 13 + cell``. In the own lane ``dy == 0`` is skipped (t
 the ego). When several rows fall into one cell, the one the reference visits last wins: the latest in file order
 (largest ``last_line_number`` within the dataset). 0 = empty.
 
-Method: rows sorted by (frame, lane, y) per dataset; for each row and each of the three lanes one
-``searchsorted`` gives the contiguous run of candidates within +-90 ft; the candidate pairs, generated in
-(row, y) order, have non-decreasing cells per row, so the winner of each cell is one ``maximum.reduceat``
+Method: rows sorted by (frame, lane, y) per dataset (one argsort of a 64-bit key); for each row and each of the
+three lanes one ``searchsorted`` gives the contiguous run of candidates within +-90 ft; the candidate pairs,
+generated in (row, y) order, have non-decreasing cells per row, so the winner of each cell is one ``maximum.reduceat``
 over (line << 32 | vehicle id).
 """
 
@@ -49,7 +49,10 @@ def fill_grid(
     y = y.astype(np.float32, copy=False)
     lanes = int(lane.max()) + 3  # room for lane - 1 >= 0 and lane + 1 in one key space
     group = (frame.astype(np.int64) - int(frame.min())) * lanes + (lane.astype(np.int64) + 1)
-    order = np.lexsort((y, group))
+    if int(group.max()) < 2**32:  # lexsort((y, group)) at a tenth of its cost
+        order = np.argsort(_group_then_y(group, y), kind="stable")
+    else:
+        order = np.lexsort((y, group))
     group_s, y_s = group[order], y[order]
     packed_s = (order_key[order].astype(np.int64) << 32) | vehicle[order].astype(np.int64)
     row_of = order.astype(np.int64)
@@ -67,6 +70,16 @@ def fill_grid(
         for first in range(0, n, EGO_BLOCK):
             last = min(n, first + EGO_BLOCK)
             _fill_block(flat, grid_lane, lane_step, first, lo[first:last], size[first:last], y_s, packed_s, row_of)
+
+
+def _group_then_y(group: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """One uint64 key per row in (group, y) order: ``group`` (>= 0) in the high 32 bits, the float32 ``y``'s
+    bits made to sort as the numbers do in the low 32 (sign bit set: all bits flipped; else the sign bit set).
+    Equal keys are equal (group, y); -0.0 sorts just before +0.0, which moves no row across a cell: both
+    give the same dy."""
+    bits = y.view(np.uint32)
+    ordered = np.where(bits >> np.uint32(31), ~bits, bits | np.uint32(0x80000000))
+    return (group.astype(np.uint64) << np.uint64(32)) | ordered.astype(np.uint64)
 
 
 EGO_BLOCK = 1 << 16
@@ -98,6 +111,9 @@ def _fill_block(flat, grid_lane, lane_step, first, lo, size, y_s, packed_s, row_
     column = grid_lane * CELLS + cell[starts]
     flat[row_of[p_ego[starts]] * (3 * CELLS) + column] = (winner & 0xFFFFFFFF).astype(np.int32)
 
+
+TRANSPOSE_ROWS = 1 << 14
+"""Rows of the grid turned from row-major to column-major at a time (2.5 MB, in cache)."""
 
 WORKERS = 2
 """Datasets whose grids are computed and validated at once, on threads (numpy and Polars release the GIL),
@@ -163,7 +179,8 @@ class _Slot:
         fill_grid(grid, *(part[c].to_numpy() for c in ("frame_id", "lane_id", "local_y", "vehicle_id",
                                                          "last_line_number")))
         by_column = self.columns_buffer[: 3 * CELLS * rows].reshape(3 * CELLS, rows)
-        np.copyto(by_column, grid.T)
+        for first in range(0, rows, TRANSPOSE_ROWS):  # in blocks that stay in cache: 4x faster than at once
+            np.copyto(by_column[:, first:first + TRANSPOSE_ROWS], grid[first:first + TRANSPOSE_ROWS].T)
         out = part.select("dataset_id", "vehicle_id", "frame_id", "line_number").with_columns(
             [pl.Series(name, by_column[j]) for j, name in enumerate(GRID_COLUMNS)]
         )
