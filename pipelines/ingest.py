@@ -395,8 +395,9 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
     work_dir.mkdir(parents=True, exist_ok=True)
     rows_path = work_dir / f"{name}.{sha[:16]}.rows.parquet"
     rejects_path = work_dir / f"{name}.{sha[:16]}.rejects.parquet"
-    # Work files live for one ingest: fast compression beats small files here.
-    rows.write_parquet(rows_path, compression="lz4", statistics=False)
+    # Work files live for one ingest, mostly in the page cache: no compression (0.4 s instead of lz4's 0.6 s
+    # per 2 M rows, and DuckDB loads them as fast), no statistics.
+    rows.write_parquet(rows_path, compression="uncompressed", statistics=False)
     rejects.write_parquet(rejects_path, compression="lz4")
     return ParsedFile(
         source_file=name,
