@@ -15,7 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
 
+from schemas.warehouse import Warehouse
 from trajmodel.data import open_split
 from trajmodel.evaluate import load_run_model
 from trajmodel.runs import NO_PROVENANCE, data_source
@@ -34,9 +37,6 @@ class NoAttention(ValueError):
 def spatial_figure(res: dict):
     """The mean spatial weights on the 3x13 grid, one panel per lateral maneuver, all on ONE colour scale centred
     on the uniform level 1/40 (white; red above, blue below), so near-uniform weights do not read as structure."""
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import Normalize
-
     s = res["spatial"]
     means = []
     for c in range(len(LATERAL)):
@@ -47,7 +47,8 @@ def spatial_figure(res: dict):
     # at least +-20 % of uniform, so that deviations of a few per cent stay pale instead of filling the scale
     half = max(float(np.abs(finite - UNIFORM_SPATIAL).max()), 0.2 * UNIFORM_SPATIAL)
     norm = Normalize(UNIFORM_SPATIAL - half, UNIFORM_SPATIAL + half)
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6), constrained_layout=True)
+    fig = Figure(figsize=(7, 6), layout="constrained")  # no pyplot: no backend, no global figure to close
+    axes = fig.subplots(3, 1)
     for ax, name, grid, (mean, n) in zip(axes, LATERAL, grids, means):
         im = ax.imshow(grid, cmap="RdBu_r", norm=norm, aspect="auto")
         ax.set_yticks([0, 1, 2], ["left", "same", "right"])
@@ -86,13 +87,6 @@ def collect(warehouse_dir: Path, run_id: str, split: str = "test", max_samples: 
 
 def export(warehouse_dir: Path, run_id: str, split: str = "test", max_samples: int | None = 20000, device: str = "auto") -> dict:
     """Writes the npz and the figures; returns their paths and the mean weights."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from schemas.warehouse import Warehouse
-
     res = collect(warehouse_dir, run_id, split, max_samples, device)
     folder = Warehouse(warehouse_dir).reports_dir / run_id
     folder.mkdir(parents=True, exist_ok=True)
@@ -101,7 +95,8 @@ def export(warehouse_dir: Path, run_id: str, split: str = "test", max_samples: i
     summary = {}
     if "temporal" in res:
         t = res["temporal"]
-        fig, ax = plt.subplots(figsize=(5, 3.5))
+        fig = Figure(figsize=(5, 3.5))
+        ax = fig.subplots()
         labels = [f"t-{k}" if k else "t" for k in range(5, -1, -1)]
         for c, name in enumerate(LATERAL):
             sel = res["lateral"] == c
@@ -116,13 +111,11 @@ def export(warehouse_dir: Path, run_id: str, split: str = "test", max_samples: i
         fig.tight_layout()
         files["temporal_png"] = str(folder / f"attention-temporal-{split}.png")
         fig.savefig(files["temporal_png"], dpi=120)
-        plt.close(fig)
         summary["temporal_mean"] = t.mean(0).tolist()
     if "spatial" in res:
         s = res["spatial"]
         fig = spatial_figure(res)
         files["spatial_png"] = str(folder / f"attention-spatial-{split}.png")
         fig.savefig(files["spatial_png"], dpi=120)
-        plt.close(fig)
         summary["spatial_mean"] = s.mean(0).tolist()
     return {"files": files, "samples": int(res["index"].shape[0]), **summary}

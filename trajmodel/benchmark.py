@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import torch
+from matplotlib.figure import Figure
 
 from schemas.warehouse import Warehouse
 from trajmodel import stats
@@ -433,17 +434,13 @@ def atomic_write(path: Path, text: str) -> None:
 
 def curves_png(wh: Path, result: dict, path: Path) -> None:
     """Validation loss against training samples, one panel per learned model, one line per seed (metrics.csv)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     learned = [m for m in result["runs"] if m != "cv"]
     if not learned:
         return
     cols = min(3, len(learned))
     rows = -(-len(learned) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+    fig = Figure(figsize=(4 * cols, 3 * rows))  # no pyplot: no backend, no global figure to close
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax, model in zip(axes.flat, learned):
         for r in result["runs"][model]:
             mfile = run_dir(wh, r["run_id"]) / "metrics.csv"
@@ -464,5 +461,4 @@ def curves_png(wh: Path, result: dict, path: Path) -> None:
     fig.tight_layout()
     tmp = path.with_name(path.stem + ".tmp.png")
     fig.savefig(tmp, dpi=110)
-    plt.close(fig)
     tmp.replace(path)

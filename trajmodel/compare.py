@@ -10,6 +10,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import polars as pl
+from matplotlib.figure import Figure
+
+from schemas.warehouse import Warehouse
 from trajmodel.metrics import FT_TO_M
 from trajmodel.published import CS_TABLE, STA_TABLE
 from trajmodel.runs import latest_results
@@ -61,14 +65,6 @@ def header(protocol: str) -> list[str]:
 
 
 def _write(warehouse_dir: Path, rows: list[dict], protocol: str) -> dict:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import polars as pl
-
-    from schemas.warehouse import Warehouse
-
     folder = Warehouse(warehouse_dir).reports_dir
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / f"compare-{protocol}"
@@ -82,12 +78,12 @@ def _write(warehouse_dir: Path, rows: list[dict], protocol: str) -> dict:
     note = ("\nHorizons are 0.2 s steps in metres, except rows in ft (physics-notebook protocol: 0.1 ... 0.5 s, feet, "
             "raw 10 Hz tracks; not comparable with the other rows, spec 4.6).\n") if protocol == "sta" else "\n"
     stem.with_suffix(".md").write_text("\n".join(md) + "\n" + note)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5))  # no pyplot: no backend, no global figure to close
+    ax = fig.subplots()
     draw_rmse(ax, rows, protocol)
     measured = sorted({r["data"].split(", data_version")[0] for r in rows if r["source"] == "measured"})
     fig.text(0.01, -0.02, "measured on: " + ("; ".join(measured) or "no run yet"), fontsize=6, va="top", wrap=True)
     fig.savefig(stem.with_suffix(".png"), dpi=120, bbox_inches="tight")
-    plt.close(fig)
     return {"csv": str(stem.with_suffix(".csv")), "md": str(stem.with_suffix(".md")), "png": str(stem.with_suffix(".png"))}
 
 

@@ -12,8 +12,11 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import torch
+from matplotlib.figure import Figure
 
+from schemas.warehouse import Warehouse
 from trajmodel.data import STEP, SplitData, fut_len, open_split
 from trajmodel.losses import gaussian_nll, mixture_nll
 from trajmodel.metrics import FT_TO_M, StepErrors
@@ -180,14 +183,6 @@ def result_table(res: dict) -> list[dict]:
 
 def write_run_report(warehouse_dir: Path, res: dict) -> dict:
     """CSV, Markdown and a PNG (RMSE per step, like the paper's figure) under reports/<run id>/."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import polars as pl
-
-    from schemas.warehouse import Warehouse
-
     folder = Warehouse(warehouse_dir).reports_dir / res["run_id"]
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / f"{res['split']}-rmse"
@@ -206,7 +201,8 @@ def write_run_report(warehouse_dir: Path, res: dict) -> dict:
         nll = "" if r["nll"] is None else f"{r['nll']:.3f}"
         lines.append(f"| {r['step']} | {r['horizon_s']:.1f} | {r['rmse_m']:.4f} | {r['rmse_ft']:.4f} | {nll} | {r['count']} |")
     stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig = Figure(figsize=(5, 3.5))  # no pyplot: no backend, no global figure to close
+    ax = fig.subplots()
     ax.plot(res["horizon_s"], res["rmse_m"], marker="o", label=res["model"])
     ax.set_xlabel("prediction horizon (s)")
     ax.set_ylabel("RMSE (m)")
@@ -215,5 +211,4 @@ def write_run_report(warehouse_dir: Path, res: dict) -> dict:
     ax.legend()
     fig.tight_layout()
     fig.savefig(stem.with_suffix(".png"), dpi=120)
-    plt.close(fig)
     return {"csv": str(stem.with_suffix(".csv")), "md": str(stem.with_suffix(".md")), "png": str(stem.with_suffix(".png"))}

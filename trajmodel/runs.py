@@ -97,7 +97,7 @@ def _connect(path: Path, read_only: bool = False) -> duckdb.DuckDBPyConnection:
     db = con.execute("select current_database()").fetchall()[0][0]
     if not read_only:
         con.execute(f'create schema if not exists "{db}".eval')
-    if con.execute(f"select count(*) from information_schema.schemata where catalog_name = ? and schema_name = 'eval'", [db]).fetchall()[0][0]:
+    if con.execute(sql_text("queries/eval_has_schema"), {"db": db}).fetchall()[0][0]:
         con.execute(f'use "{db}".eval')
     return con
 
@@ -142,9 +142,7 @@ def _query(warehouse_dir: Path, name: str, params: dict | None = None) -> list[d
         return []
     con = _connect(wh.require("eval.duckdb"), read_only=True)
     try:
-        tables = {r[0] for r in con.execute(
-            "select table_name from information_schema.tables where table_schema = 'eval' and table_catalog = current_database()"
-        ).fetchall()}
+        tables = {r[0] for r in con.execute(sql_text("queries/eval_tables")).fetchall()}
         if not {"runs", "results"} <= tables:
             return []
         cur = con.execute(sql_text(f"queries/eval_{name}"), params or {})
