@@ -41,6 +41,8 @@ DB_URL_SETTINGS = ("PREFECT_API_DATABASE_CONNECTION_URL", "PREFECT_SERVER_DATABA
 RUN_SERVER_SETTINGS = {
     "PREFECT_SERVER_UI_ENABLED": "false",
     "PREFECT_SERVER_REGISTER_BLOCKS_ON_START": "false",  # the flows use no blocks; `ngsim serve` registers them
+    # else Prefect still hashes the block registry and records it as registered, and `ngsim serve` would skip it
+    "PREFECT_SERVER_MEMOIZE_BLOCK_AUTO_REGISTRATION": "false",
     **{f"PREFECT_SERVER_SERVICES_{name}_ENABLED": "false" for name in (
         "SCHEDULER", "LATE_RUNS", "FOREMAN", "REPOSSESSOR", "PAUSE_EXPIRATIONS", "CANCELLATION_CLEANUP",
         "CLEANUP_RECONCILER", "TRIGGERS")},

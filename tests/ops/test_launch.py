@@ -156,4 +156,6 @@ def test_a_server_from_the_template_answers(tmp_path, cache):
         proc, _ = server.start_server(tmp_path / home, lambda line: None, for_one_run=True)
         launch.stop_process(proc)
         assert launch.template_db().is_file()
+        # blocks neither registered nor recorded as registered: `ngsim serve` on this home registers them
+        assert not (tmp_path / home / "memo_store.toml").exists()
     assert (tmp_path / "home2" / launch.DB_NAME).is_file()
