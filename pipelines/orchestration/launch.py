@@ -106,13 +106,20 @@ def template_db() -> Path:
 
 def _copy_db(source: Path, target: Path) -> None:
     """A consistent copy of the SQLite database ``source`` (SQLite's backup API, so a live one is fine) as one
-    file ``target`` in rollback-journal mode (Prefect sets its own journal mode when it opens it)."""
+    file ``target`` in rollback-journal mode (Prefect sets its own journal mode when it opens it). sqlite3.Error
+    unless the copy passes SQLite's integrity check and holds a migrated Prefect database (its alembic_version):
+    a damaged or truncated file is never passed on."""
     src = sqlite3.connect(f"file:{source}?mode=ro", uri=True)
     try:
         dst = sqlite3.connect(target)
         try:
             src.backup(dst)
             dst.execute("pragma journal_mode = delete")
+            check = dst.execute("pragma integrity_check").fetchall()
+            if check != [("ok",)]:
+                raise sqlite3.DatabaseError(f"{source}: integrity check: {check[:3]}")
+            if not dst.execute("select version_num from alembic_version").fetchall():
+                raise sqlite3.DatabaseError(f"{source}: no migration recorded")
         finally:
             dst.close()
     finally:
@@ -132,7 +139,7 @@ def _from_template(db: Path) -> bool:
         return True
     except (OSError, sqlite3.Error):
         tmp.unlink(missing_ok=True)
-        return False  # an unreadable template: the server migrates its database itself
+        return False  # an unreadable or damaged template: the server migrates its database itself, saves anew
 
 
 def save_template_db(server: LocalServer) -> None:

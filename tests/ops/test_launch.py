@@ -73,12 +73,15 @@ def test_a_launched_server_that_dies_is_named_with_its_log(tmp_path, monkeypatch
     assert said[0].startswith(f"starting a local Prefect server on {dead.url}")
 
 
-def _db(path, rows: int = 3) -> None:
-    """A small SQLite database in WAL mode, as Prefect keeps its own."""
+def _db(path, rows: int = 3, migrated: bool = True) -> None:
+    """A small SQLite database in WAL mode with Alembic's version table, as Prefect keeps its own."""
     con = sqlite3.connect(path)
     con.execute("pragma journal_mode = wal")
-    con.execute("create table t (n integer)")
-    con.executemany("insert into t values (?)", [(i,) for i in range(rows)])
+    con.execute("create table t (n integer, pad text)")
+    con.executemany("insert into t values (?, ?)", [(i, "x" * 200) for i in range(rows)])
+    if migrated:
+        con.execute("create table alembic_version (version_num varchar(32) not null)")
+        con.execute("insert into alembic_version values ('27d8f4e1a6c9')")
     con.commit()
     con.close()
 
@@ -159,3 +162,41 @@ def test_a_server_from_the_template_answers(tmp_path, cache):
         # blocks neither registered nor recorded as registered: `ngsim serve` on this home registers them
         assert not (tmp_path / home / "memo_store.toml").exists()
     assert (tmp_path / "home2" / launch.DB_NAME).is_file()
+
+
+def _truncated(path) -> None:
+    _db(path, rows=2000)
+    con = sqlite3.connect(path)
+    con.execute("pragma wal_checkpoint(truncate)")
+    con.execute("pragma journal_mode = delete")
+    con.close()
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "not migrated", "empty"])
+def test_a_damaged_template_is_not_used_and_is_saved_anew(tmp_path, cache, damage):
+    template = launch.template_db()
+    template.parent.mkdir(parents=True)
+    if damage == "garbage":
+        template.write_bytes(b"SQLite format 3\0" + b"\x17" * 5000)
+    elif damage == "truncated":
+        _truncated(template)
+    elif damage == "not migrated":
+        _db(template, migrated=False)
+    else:
+        template.write_bytes(b"")
+    server = launch.launch(tmp_path / "home", for_one_run=True)
+    launch.stop_process(server.proc)
+    assert not (server.home / launch.DB_NAME).exists(), "a damaged template was copied"
+    assert server.save_template  # the server's freshly migrated database replaces it
+    assert [p.name for p in server.home.iterdir() if p.name.startswith(launch.DB_NAME)] == []
+
+
+def test_a_damaged_database_is_not_saved_as_the_template(tmp_path, cache):
+    home = tmp_path / "home"
+    home.mkdir()
+    _truncated(home / launch.DB_NAME)
+    launch.save_template_db(launch.LocalServer(None, "", home, 0.0))
+    assert not launch.template_db().exists()
+    assert not any(launch.template_db().parent.iterdir())  # no temporary copy left either
