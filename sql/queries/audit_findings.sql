@@ -1,12 +1,14 @@
 -- Suspicious raw data (pipelines/audit.py), all four kinds in two sorts of raw.trajectories: one row per kind
 -- found: (kind, count, the first $examples findings as 'file:line' in (file, line) order).
 -- A finding's line is the first row of its (dataset, vehicle, frame) key for 'conflict', else its own row.
+-- The sorts carry integers only: a finding is (dataset, line) until the end, where its dataset names its file
+-- (each dataset comes from one file, pipelines/ingest.py); a file name in the sorts cost 40 % more.
 -- Feet and frames of 0.1 s; $reuse_gap frames (10 s) split a vehicle id's track into two vehicles.
 
 with tracks as materialized (
     -- one sort by (dataset, vehicle, frame) gives the frame steps and the keys on several rows
     select
-        source_file, line_number, dataset_id, vehicle_id, frame_id,
+        line_number, dataset_id, vehicle_id, frame_id,
         frame_id - lag(frame_id) over track as step,
         coalesce(lag(frame_id) over track = frame_id, false)
             or coalesce(lead(frame_id) over track = frame_id, false) as shares_key
@@ -20,7 +22,7 @@ repeated_keys as (
 
 conflicting as (
     -- two or more rows on one key that differ in some source column (exact duplicates: staging's business)
-    select 'conflict' as kind, min(source_file) as source_file, min(line_number) as line_number
+    select 'conflict' as kind, dataset_id, min(line_number) as line_number
     from raw.trajectories
     join repeated_keys using (dataset_id, vehicle_id, frame_id)
     group by dataset_id, vehicle_id, frame_id
@@ -30,7 +32,7 @@ conflicting as (
 ),
 
 stepped as (
-    select case when step > $reuse_gap then 'reuse' else 'gap' end as kind, source_file, line_number
+    select case when step > $reuse_gap then 'reuse' else 'gap' end as kind, dataset_id, line_number
     from tracks
     where step > 1
 ),
@@ -38,7 +40,7 @@ stepped as (
 ahead as (
     -- the second sort, by (dataset, frame, lane, Local_Y): the next vehicle ahead in the same lane
     select
-        source_file, line_number, vehicle_id, local_y,
+        dataset_id, line_number, vehicle_id, local_y,
         lead(vehicle_id) over lane_order as next_id,
         lead(local_y) over lane_order - lead(v_length) over lane_order as next_rear
     from raw.trajectories
@@ -46,9 +48,13 @@ ahead as (
 ),
 
 overlapping as (
-    select 'overlap' as kind, source_file, line_number
+    select 'overlap' as kind, dataset_id, line_number
     from ahead
     where next_id is not null and next_id <> vehicle_id and local_y > next_rear
+),
+
+dataset_files as (
+    select distinct dataset_id, source_file from raw.trajectories
 ),
 
 findings as (
@@ -61,4 +67,5 @@ findings as (
 
 select kind, count(*), min_by(source_file || ':' || line_number, (source_file, line_number), $examples)
 from findings
+join dataset_files using (dataset_id)
 group by kind
