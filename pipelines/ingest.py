@@ -386,7 +386,8 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
     rows = _to_contract(rows, name)
     # Data checks here, on the frame in memory and in parallel per file; load_parsed re-checks the schema.
     check_bounds(rows, name)  # file, line and column of a value outside schemas.raw.RANGES
-    _validate(RawTrajectory, rows, name, "raw.trajectories")
+    _validate(ParsedTrajectory, rows, name, "raw.trajectories")
+    _require_unique_lines(rows, name)  # with the line above: all of RawTrajectory
     _validate(RawReject, rejects, name, "raw.rejects")
     rows_skipped = sum(n for _, n in skipped)
     dataset_ids = tuple(sorted(rows["dataset_id"].unique().to_list()))
@@ -439,11 +440,7 @@ RAW_SQL = tuple(f"raw/{t.split('.')[1]}" for t in _TABLES)
 
 def _table_columns(con: duckdb.DuckDBPyConnection, table: str) -> dict[str, str] | None:
     schema, name = table.split(".")
-    got = con.execute(
-        "select column_name, data_type from information_schema.columns "
-        "where table_schema = ? and table_name = ? order by ordinal_position",
-        [schema, name],
-    ).fetchall()
+    got = con.execute(sql_text("queries/ingest_table_columns"), {"schema": schema, "table": name}).fetchall()
     return dict(got) if got else None
 
 
@@ -468,8 +465,28 @@ def _read_log(db_path: Path) -> dict[str, dict]:
     with connect(db_path) as con:
         if any(_table_columns(con, t) != cols for t, cols in _TABLES.items()):
             return {}
-        log = con.sql("select * from raw.ingest_log").pl()
+        log = con.sql(sql_text("queries/ingest_log")).pl()
     return {r["source_file"]: r for r in log.iter_rows(named=True)}
+
+
+class ParsedTrajectory(RawTrajectory):
+    """RawTrajectory without its key's uniqueness check, for the rows of ONE parsed file: there the key
+    (source_file, line_number) is unique exactly when the file name is one value and the line numbers are
+    distinct, which :func:`_require_unique_lines` checks at a tenth of the cost of Pandera's hash of the
+    (string, integer) pairs (0.03 instead of 0.4-1.2 cpu-s per 2 M rows)."""
+
+    class Config:
+        unique = None
+
+
+def _require_unique_lines(rows: pl.DataFrame, name: str) -> None:
+    """IngestError unless ``rows`` (one parsed file) hold one source_file and distinct line numbers."""
+    if rows.height and rows["source_file"].n_unique() != 1:
+        raise IngestError(f"{name}: the parsed rows carry {rows['source_file'].n_unique()} file names; expected one")
+    if rows["line_number"].n_unique() != rows.height:
+        repeated = rows.filter(pl.col("line_number").is_duplicated())["line_number"].unique().sort().head(5)
+        raise IngestError(f"{name}: rows fail the raw.trajectories schema (schemas/raw.py): line numbers "
+                          f"{repeated.to_list()} occur more than once; expected one row per line")
 
 
 def _validate(model, df: pl.DataFrame | pl.LazyFrame, name: str, table: str) -> None:
@@ -522,7 +539,7 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
         # load the files with all its threads
         con.execute("set preserve_insertion_order = false")
         _ensure_tables(con)
-        kept = con.execute("select source_file, dataset_ids from raw.ingest_log").fetchall()
+        kept = con.execute(sql_text("queries/ingest_kept_datasets")).fetchall()
         owners: dict[int, list[str]] = {}
         for f, ids in kept:
             if f in raw_dir_files and f not in names:
@@ -536,9 +553,7 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
         con.execute("begin transaction")
         try:
             for p in parsed:
-                replaced = con.execute(
-                    "select count(*) from raw.trajectories where source_file = ?", [p.source_file]
-                ).fetchall()[0][0]
+                replaced = con.execute(sql_text("queries/ingest_file_rows"), {"file": p.source_file}).fetchall()[0][0]
                 for t in _TABLES:
                     con.execute(f"delete from {t} where source_file = ?", [p.source_file])
                 con.execute("insert into raw.trajectories by name select * from read_parquet(?)", [p.rows_path])
@@ -553,12 +568,9 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
                     ],
                 )
                 reports.append(_report(p, replaced))
-            present = sorted(
-                {r[0] for r in con.execute("select source_file from raw.ingest_log").fetchall()}
-                | {r[0] for r in con.execute("select distinct source_file from raw.trajectories").fetchall()}
-            )
+            present = [r[0] for r in con.execute(sql_text("queries/ingest_present_files")).fetchall()]
             for gone in (f for f in present if f not in raw_dir_files):
-                n = con.execute("select count(*) from raw.trajectories where source_file = ?", [gone]).fetchall()[0][0]
+                n = con.execute(sql_text("queries/ingest_file_rows"), {"file": gone}).fetchall()[0][0]
                 for t in _TABLES:
                     con.execute(f"delete from {t} where source_file = ?", [gone])
                 reports.append(
@@ -567,11 +579,9 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
                         dropped={"file no longer in the raw folder": n},
                     )
                 )
-            log = con.sql("select * from raw.ingest_log").pl()
+            log = con.sql(sql_text("queries/ingest_log")).pl()
             _validate(IngestLog, log, "raw.ingest_log", "raw.ingest_log")
-            counts = dict(
-                con.execute("select source_file, count(*) from raw.trajectories group by all").fetchall()
-            )
+            counts = dict(con.execute(sql_text("queries/ingest_rows_per_file")).fetchall())
             for f, loaded in log.select("source_file", "rows_loaded").iter_rows():
                 if counts.get(f, 0) != loaded:
                     raise IngestError(f"{f}: raw.trajectories holds {counts.get(f, 0):,} rows, its log says {loaded:,}")
