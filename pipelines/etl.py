@@ -1,8 +1,10 @@
 """The ngsim-etl run sequence: ingest every raw file, run the feature stages, publish the Parquet splits.
 
 This module knows nothing of Prefect. :func:`run_sequence` takes a :class:`Runner`, which executes each step:
-:class:`PlainRunner` (what tests and benchmarks use, through :func:`run_etl`) calls them directly;
-:mod:`pipelines.orchestration.etl_flow` runs each as a named Prefect task.
+the plain :class:`Runner` (what tests and benchmarks use, through :func:`run_etl`) calls them directly;
+:mod:`pipelines.orchestration.etl_flow`'s runner runs each as a named Prefect task. The raw folder is listed
+once per run (:func:`pipelines.rawfolder.list_raw_files`, by `ngsim etl` before it starts anything, or here):
+that listing is what the step keys hash and what the ingest plans.
 
 Skipping unchanged steps: every step has a *key*, the SHA-256 of the input files' names and hashes, the step's
 code (its module's import closure and its SQL files, :mod:`pipelines.versions`), the ETL options and the key of
