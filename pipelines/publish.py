@@ -50,13 +50,24 @@ def _samples_of(con: duckdb.DuckDBPyConnection, dataset: int) -> pl.DataFrame:
     grid = con.sql(f"select line_number, columns('^grid_\\d\\d$') from features.neighbour_grid where {where}").pl()
     return pl.concat([
         rows.drop("line_number"),
-        labels.drop("line_number")[_positions(labels, lines, "features.maneuvers", dataset)],
-        grid.drop("line_number")[_positions(grid, lines, "features.neighbour_grid", dataset)],
+        take_rows(labels.drop("line_number"), _positions(labels, lines, "features.maneuvers", dataset)),
+        take_rows(grid.drop("line_number"), _positions(grid, lines, "features.neighbour_grid", dataset)),
         rows.select("line_number"),
     ], how="horizontal")
 
 
-def _positions(table: pl.DataFrame, lines: np.ndarray, name: str, dataset: int) -> pl.Series:
+def take_rows(frame: pl.DataFrame, rows: np.ndarray) -> pl.DataFrame:
+    """``frame``'s rows ``rows``, in that order. Positions that only increase (sample rows in line order, tables
+    in staging order: the usual case) are taken as a mask, which copies runs of rows: 7x cheaper than a
+    gather of the 39 grid columns."""
+    if rows.size < 2 or bool((rows[1:] > rows[:-1]).all()):
+        mask = np.zeros(frame.height, dtype=bool)
+        mask[rows] = True
+        return frame.filter(pl.Series(mask))
+    return frame[pl.Series(rows)]
+
+
+def _positions(table: pl.DataFrame, lines: np.ndarray, name: str, dataset: int) -> np.ndarray:
     """The row of ``table`` (one dataset's rows of ``name``) holding each of ``lines``; StageError naming the
     first line it lacks."""
     have = table["line_number"].to_numpy()
@@ -68,7 +79,7 @@ def _positions(table: pl.DataFrame, lines: np.ndarray, name: str, dataset: int) 
         missing = int(lines[np.argmax(rows < 0)])
         raise StageError(f"{name} has no row for dataset {dataset}, line {missing}, a row of splits.sample_rows; "
                          "run the stages in order")
-    return pl.Series(rows)
+    return rows
 
 
 def _tracks_of(con: duckdb.DuckDBPyConnection, dataset: int, vehicles: pl.DataFrame) -> pl.DataFrame:

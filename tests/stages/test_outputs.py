@@ -13,7 +13,7 @@ import scipy.io
 from pipelines.config import EtlConfig
 from pipelines.export_mat import export_mat_command
 from pipelines.etl import PUBLISH, step_keys
-from pipelines.publish import publish_outputs
+from pipelines.publish import publish_outputs, take_rows
 from pipelines.stages import STAGES
 from schemas.splits import SAMPLE_COLUMNS, TRACK_COLUMNS, VEHICLE_COLUMNS
 from schemas.warehouse import Warehouse
@@ -145,3 +145,11 @@ def test_export_mat_loads_like_the_reference(published, tmp_path):
         track = tracks[int(ds) - 1][int(vid) - 1].transpose()
         assert np.argwhere(track[:, 0] == t).size == 1
     assert not list((tmp_path / "mat").glob(".*tmp"))
+
+
+@pytest.mark.parametrize("rows", [[0, 2, 3, 7], [3, 0, 7, 2], [5], []])
+def test_take_rows_keeps_the_order_asked_for(rows):
+    """publish's take_rows: a mask for increasing positions, a gather otherwise; both give the rows in order."""
+    frame = pl.DataFrame({"a": np.arange(8, dtype=np.int32), "b": np.arange(8, dtype=np.int32) * 10})
+    taken = take_rows(frame, np.array(rows, dtype=np.int64))
+    assert taken["a"].to_list() == rows and taken["b"].to_list() == [10 * r for r in rows]
