@@ -10,6 +10,10 @@ How a period is made (``shared/spec/ngsim-traffic-facts.md``, cited as "facts §
 - Every vehicle follows its leader with the IDM; lane changes are MOBIL decisions taken once a second,
   discretionary or mandatory (ramp merges, leaving the auxiliary lane before it ends, reaching the off-ramp).
   A vehicle that must merge and finds no gap noses in, and the vehicle behind it in the target lane yields.
+  On-ramp vehicles merge the way congested I-80 merges do (facts §2.2, §4.3): on the acceleration lane they
+  follow the vehicle they would merge behind, accept gaps by critical time gaps, are let in by a vehicle behind
+  at about their speed, and keep a short gap after the merge that relaxes over ~10 s; through traffic leaves
+  the merge lane ahead of the gore.
   A lane change is a minimum-jerk lateral motion of 2-7 s; until its front centre crosses the lane line the
   vehicle counts as a leader in both lanes, so nobody runs into it. Lane_ID switches when the front centre crosses the lane line.
 - The road starts populated at a congested equilibrium and is warmed up before the recording window opens.
@@ -41,13 +45,15 @@ from scipy.special import erfinv as _erfinv
 from pipelines.synth.model import FT, draw_vehicles, idm, min_jerk
 from pipelines.synth.sites import Period, Site
 
-SIM_VERSION = "2.1"
+SIM_VERSION = "2.2"
 """The traffic model's version, written to the sidecar: bump it whenever the simulated traffic changes
 (2.0: recording window from the first frame, stochastic car following, stop-and-go bottleneck, s1 gaps,
 heterogeneous desired speeds, log-normal lane-change durations; frame.py's measurement-error model.
 2.1: measurement errors reshaped (slow smooth error, small heavy-tailed jitter, rare one-frame lateral
 mis-detections; v_Acc over +-2 frames), off-ramp traffic entering on the right-hand lanes, through traffic
-keeping off the auxiliary lane, a stronger left bias and acceleration noise, I-80 waves with a plateau)."""
+keeping off the auxiliary lane, a stronger left bias and acceleration noise, I-80 waves with a plateau.
+2.2: on-ramp merges: gap seeking on the acceleration lane, critical-gap acceptance, courtesy yielding at matched
+speed, short gaps relaxing after the merge, through traffic leaving I-80's lane 6 ahead of the merge)."""
 DT = 0.1
 """Time step = NGSIM frame, s (10 Hz)."""
 UPSTREAM_M = 100.0
@@ -67,15 +73,42 @@ NOISE_EVERY = 5
 LC_EVERY = 10
 """Steps between two MOBIL decisions (1 s)."""
 LC_COOLDOWN_S = 4.0
-LC_THRESHOLD = 1.2
+LC_THRESHOLD = 1.4
 """MOBIL threshold of a discretionary change, m/s² (with LC_NOISE it sets the rate of discretionary changes)."""
 LC_NOISE = 0.2
 """Scale of the logistic noise on a discretionary lane-change score, m/s²."""
 LEFT_BIAS = 0.8
 AUX_PENALTY = 1.5
+MERGE_AVOID = 1.2
+"""Incentive, m/s², for through traffic to leave (and not to enter) the through lane that on-ramp vehicles merge
+into (I-80 lane 6), from MERGE_AVOID_BEFORE_M upstream of the gore to the end of the acceleration lane."""
+MERGE_AVOID_BEFORE_M = 150.0
+MERGE_CRIT_LEAD_S = 0.3
+MERGE_CRIT_LAG_S = 0.4
+"""Critical lead and lag time gaps of an on-ramp merge, s (facts §4.3: 0.24 s and 0.34 s, joint ML, I-80)."""
+NOSE_RAMP_M = 30.0
+"""Within this distance of the end of the acceleration lane an on-ramp vehicle with no acceptable gap noses in."""
+COURTESY_DV = 2.0
+"""Before that, the vehicle behind lets it in only when their speeds differ by less than this, m/s."""
+LANE_END_T_FACTOR = 0.3
+"""On-ramp vehicles approach the end of an acceleration lane into a through lane at this share of their time gap."""
+MERGE_END_MARGIN_M = 0.5
+"""A merging on-ramp vehicle still in its lane within this distance of the lane's end stops for the end."""
+MERGE_RELAX_S = 10.0
+MERGE_RELAX_T0 = 0.3
+MERGE_RELAX_LAG0 = 0.5
+"""Right after a merge from the on-ramp, the merged vehicle's time gap is MERGE_RELAX_T0 of its own and that of the
+vehicle behind it MERGE_RELAX_LAG0 of its own; both relax back linearly over MERGE_RELAX_S (facts §4.3: the new
+leader gap is about 0.58 and the new follower gap about 0.77 of the normal gap right after an I-80 merge, and
+both recover to about 0.88 within 10 s; the factors are lower than those gap ratios because the measured gaps
+include the standstill and s1 terms, which do not shrink)."""
 EXIT_LANE_POWER = 3.0
 """How strongly off-ramp traffic enters on the right-hand lanes (the exit share of main lane k grows as k**power)."""
-HOV_TIME_GAP_FACTOR = 0.75
+HOV_TIME_GAP_FACTOR = 0.5
+SYNC_T_FACTOR = 0.5
+"""A merging driver's time gap to the vehicle it means to merge behind, as a share of its own T."""
+SYNC_B = 2.0
+"""The hardest braking, m/s², with which an on-ramp vehicle falls back behind that vehicle."""
 LC_BASE_S = 4.0
 """Median duration of a lateral lane-change motion (facts §4.1: log-normal, speed dependent)."""
 V_FREE_MAIN = 20.0
@@ -320,6 +353,10 @@ class Simulation:
         self.ramp_start = arr(lambda g: g.ramp_start)
         self.ramp_end = arr(lambda g: g.ramp_end)
         self.merge_from = arr(lambda g: g.merge_from)
+        self.ramp_target = arr(lambda g: g.site.ramp_target_lane, np.int64)
+        # Where the on-ramp merges into a through lane (I-80) rather than an auxiliary lane (US-101, whose weave
+        # is calibrated on the plain MOBIL merge), the merge logic of SIM_VERSION 2.2 applies.
+        self.through_merge = arr(lambda g: g.site.ramp_target_lane <= g.main, bool)
         self.aux = arr(lambda g: g.aux, np.int64)
         self.aux_start = arr(lambda g: g.aux_start)
         self.aux_end = arr(lambda g: g.aux_end)
@@ -398,6 +435,17 @@ class Simulation:
         T = S[F_T] * (1.0 + bw * (tfac - 1.0))
         # I-80's lane 1 is an HOV lane: it carries 24.7 % of the entering vehicles (facts §2.2) at shorter gaps.
         T = np.where(lane == self.hov[w], T * HOV_TIME_GAP_FACTOR, T)
+        # A vehicle that has just merged from the on-ramp keeps a short gap to its new leader and relaxes to its
+        # own time gap over MERGE_RELAX_S (facts §4.3: the new leader gap is about 0.58 of the normal gap right
+        # after an I-80 merge and recovers within about 10 s).
+        # The vehicle behind it keeps about 0.77 of its normal gap and relaxes likewise (lag_relax, by leader).
+        since = t - S[F_LCT0]
+        merged = (S[F_LCO] == self.ramp_lane[w]) & (lane != self.ramp_lane[w]) & (since < MERGE_RELAX_S) & self.through_merge[w]
+        lag_relax = np.ones(n)
+        if merged.any():
+            ramp_up = np.where(merged, since / MERGE_RELAX_S, 1.0)
+            T = T * (MERGE_RELAX_T0 + (1.0 - MERGE_RELAX_T0) * ramp_up)
+            lag_relax = MERGE_RELAX_LAG0 + (1.0 - MERGE_RELAX_LAG0) * ramp_up
         s0, a, b = S[F_S0], S[F_A], S[F_B]
 
         # Occupancy entries: every vehicle in its (target) lane; lane changers also in their origin lane; a
@@ -429,7 +477,9 @@ class Simulation:
             has_b = (behind >= 0) & (slane_key[np.maximum(behind, 0)] == slane_key[r])
             fb = sown[np.maximum(behind, 0)]
             gap_b = y[wish_idx] - length[wish_idx] - y[fb]
-            keep = ~has_b | (gap_b > 1.0 + v[fb] * v[fb] / 8.0)
+            # (closing in on it: at about the same speed it only has to drop back)
+            closing = np.where(self.through_merge[w[wish_idx]], np.maximum(v[fb] - v[wish_idx], 0.0), v[fb])
+            keep = ~has_b | (gap_b > 1.0 + closing * closing / 8.0)
             if keep.all():
                 break
             S[F_WISH, wish_idx[~keep]] = 0
@@ -441,24 +491,45 @@ class Simulation:
         rank = np.empty(m, np.int64)
         rank[order] = np.arange(m)
 
-        def acc_vs(i, ld, lane_i):
+        def acc_vs(i, ld, lane_i, ends=True):
             """IDM acceleration of vehicles i behind leaders ld (-1 = none) in lanes lane_i; a lane that ends is
-            a standing obstacle at its end."""
+            a standing obstacle at its end (where `ends`)."""
             has = ld >= 0
             ldc = np.where(has, ld, 0)
             gap = np.where(has, y[ldc] - length[ldc] - y[i], np.inf)
             dv = np.where(has, v[i] - v[ldc], 0.0)
             al = np.where(has, a_prev[ldc], 0.0)
-            gap_end = self.lane_end[wl[i] + lane_i] - y[i]
+            gap_end = np.where(ends, self.lane_end[wl[i] + lane_i] - y[i], np.inf)
             use_end = gap_end < gap
             gap = np.where(use_end, gap_end, gap)
             dv = np.where(use_end, v[i], dv)
             al = np.where(use_end, 0.0, al)
-            return idm(v[i], v0[i], T[i], s0[i], a[i], b[i], gap, dv, al)
+            Ti = T[i] * np.where(has & ~use_end, lag_relax[ldc], 1.0)
+            # Drivers on an acceleration lane that ends in a taper run closer to its end than to a stopped vehicle.
+            Ti = np.where(use_end & self.through_merge[w[i]], Ti * LANE_END_T_FACTOR, Ti)
+            return idm(v[i], v0[i], Ti, s0[i], a[i], b[i], gap, dv, al)
 
         acc = acc_vs(np.arange(n), lead_e[:n], lane)
         if len(lc_idx):
-            acc[lc_idx] = np.minimum(acc[lc_idx], acc_vs(lc_idx, lead_e[n:n2], elane[n:n2]))
+            # A vehicle merging out of the acceleration lane into a through lane is not held by that lane's end
+            # (it is already steering into the gap it has taken) until it is nearly there.
+            out_of_ramp = (elane[n:n2] == self.ramp_lane[w[lc_idx]]) & self.through_merge[w[lc_idx]] & (
+                self.ramp_end[w[lc_idx]] - y[lc_idx] > MERGE_END_MARGIN_M)
+            acc[lc_idx] = np.minimum(acc[lc_idx], acc_vs(lc_idx, lead_e[n:n2], elane[n:n2], ~out_of_ramp))
+        # Gap seeking on the acceleration lane: an on-ramp vehicle also follows the vehicle that would lead it
+        # in the target lane (at a merging driver's short time gap, and braking no harder than SYNC_B for it),
+        # so that it rolls alongside that lane at its speed and merges into a gap behind that vehicle instead
+        # of stopping at the end of the lane (facts §2.2: I-80 merges roll in at about 3.6 m/s).
+        seek = np.flatnonzero((lane == self.ramp_lane[w]) & ~lc & (y >= self.merge_from[w]) & self.through_merge[w])
+        if len(seek):
+            nl = self._leader_in(seek, lane[seek] - 1, w, y, skeys, sown, slane_key)
+            nlc = np.maximum(nl, 0)
+            gap_nl = y[nlc] - length[nlc] - y[seek]
+            has = (nl >= 0) & (gap_nl > 0.0)
+            if has.any():
+                i, ld = seek[has], nl[has]
+                a_seek = idm(v[i], v0[i], T[i] * SYNC_T_FACTOR, s0[i], a[i], b[i], gap_nl[has], v[i] - v[ld], a_prev[ld])
+                acc[i] = np.minimum(acc[i], np.maximum(a_seek, -SYNC_B))
         # Driver-internal variability: an AR(1) acceleration noise per driver (correlation time ACC_NOISE_TAU_S),
         # drawn from a hash of (vehicle, step) so that a world's run does not depend on the others.
         # It is updated every NOISE_EVERY steps (the hashes are a noticeable share of a step's work).
@@ -542,6 +613,18 @@ class Simulation:
         if gone.any():
             self.S = S[:, ~gone]
         self._insert(step, t, ins)
+
+    @staticmethod
+    def _leader_in(i, tgt, w, y, skeys, sown, slane_key):
+        """The vehicle (-1: none) that would lead vehicles i in lanes tgt, skipping their own entries there (a
+        nosing-in vehicle is listed in both lanes)."""
+        m = len(skeys)
+        key = w[i] * MAX_LANES + tgt
+        pos = np.searchsorted(skeys, key * KEY_LANE + (y[i] + KEY_SHIFT))
+        posc = np.minimum(pos, m - 1)
+        pos = np.where((pos < m) & (sown[posc] == i), pos + 1, pos)
+        posc = np.minimum(pos, m - 1)
+        return np.where((pos < m) & (slane_key[posc] == key), sown[posc], -1)
 
     def _lane_changes(self, step, t, acc, w, lane, lc, v0, T, skeys, sown, slane_key, rank, lead_e):
         S = self.S
@@ -645,6 +728,11 @@ class Simulation:
             close_f = np.maximum(vc - v_nl, 0.0) ** 2 / (2.0 * b_safe)
             close_b = np.maximum(v_f - vc, 0.0) ** 2 / (2.0 * b_safe)
             safe = (gap_f > s_min + close_f) & (gap_b > s_min + close_b) & (a_nf_new > -b_safe) & (a_self_new > -b_safe)
+            # An on-ramp vehicle accepts a gap by its critical time gaps instead (facts §4.3: I-80 critical gaps
+            # 0.24 s lead, 0.34 s lag), with room for either to brake to the other's speed at b_safe.
+            merge_ok = (gap_f > s_min + vc * MERGE_CRIT_LEAD_S + close_f) & (gap_b > s_min + v_f * MERGE_CRIT_LAG_S + close_b)
+            through = self.through_merge[wc]
+            safe = np.where((lc_ == ramp) & through, merge_ok, safe)
             p_eff = np.where(mand, 0.1, pol[ci])
             incentive = a_self_new - acc[ci] + p_eff * (d_nf + d_of)
             # A ramp vehicle takes the first safe gap (facts §2.2: I-80 merges roll in at ~3.6 m/s), whatever
@@ -654,6 +742,12 @@ class Simulation:
             incentive = incentive + np.where(d < 0, LEFT_BIAS, -LEFT_BIAS)
             # Through traffic entering the auxiliary lane pays a penalty (it must leave again).
             incentive = np.where((tgt == aux) & ~ex, incentive - AUX_PENALTY, incentive)
+            # Through traffic keeps out of the lane that on-ramp vehicles merge into, near the merge (it leaves
+            # that lane ahead of the on-ramp and does not enter it alongside the acceleration lane).
+            near_merge = (lc_ <= main) & (self.ramp_target[wc] <= main) & (yc < self.ramp_end[wc]) & (
+                yc >= self.merge_from[wc] - MERGE_AVOID_BEFORE_M)
+            incentive = np.where(near_merge & (lc_ == self.ramp_target[wc]), incentive + MERGE_AVOID, incentive)
+            incentive = np.where(near_merge & (tgt == self.ramp_target[wc]), incentive - MERGE_AVOID, incentive)
             u = _uniform_hash(S[F_HASH, ci], step, k)
             noise = LC_NOISE * np.log(u / (1.0 - u))
             score = incentive + urg - np.where(mand, 0.0, LC_THRESHOLD) + noise
@@ -664,9 +758,17 @@ class Simulation:
             best_tgt = np.where(better, tgt, best_tgt)
             mand_best = np.where(better, mand, mand_best)
             # Mandatory, no acceptable gap, deadline near: nose in if the vehicle behind there can still stop.
-            # On-ramp vehicles nose in anywhere in the merge zone (the zipper of a congested merge).
-            near = (dist < 150.0) | (lc_ == ramp)
-            nose = valid & mand & ~safe & near & (gap_f > 0.5) & (gap_b > 1.0 + v_f * v_f / 6.0)
+            # An on-ramp vehicle noses in near the end of the acceleration lane, and before that only while it
+            # rolls at about the target lane's speed (the courtesy of a congested merge: the vehicle behind lets
+            # in one that is alongside it, not one that is waiting).
+            # At about the same speed the vehicle behind needs no room to stop: it only drops back (the ACC
+            # model's constant-acceleration heuristic keeps its braking near b for a cut-in that is not closing).
+            # (Into an auxiliary lane: anywhere in the merge zone, the zipper of a congested weave.)
+            near = np.where(through, (dist < 150.0) & ((lc_ != ramp) | (dist < NOSE_RAMP_M)),
+                            (dist < 150.0) | (lc_ == ramp))
+            courtesy = (lc_ == ramp) & through & (np.abs(vc - v_f) < COURTESY_DV)
+            closing = np.where(through, np.maximum(v_f - vc, 0.0), v_f)
+            nose = valid & mand & ~safe & (near | courtesy) & (gap_f > 0.5) & (gap_b > 1.0 + closing * closing / 6.0)
             wish_lane = np.where(nose, tgt, wish_lane)
         go = best_dir != 0
         S[F_WISH, cand] = np.where(go, 0, wish_lane)
@@ -689,6 +791,14 @@ class Simulation:
         z = np.sqrt(2.0) * _erfinv(2.0 * ue - 1.0)
         slow = 1.0 + 0.35 * np.clip(1.0 - v[ci] / 12.0, 0.0, 1.0)
         dur = np.clip(LC_BASE_S * S[F_LCS, ci] * slow * np.exp(0.25 * z) * np.where(mand_go, 0.8, 1.0), 1.5, 10.0)
+        # A vehicle merging out of an acceleration lane near its end crosses the lane line before it gets there
+        # (the end does not hold it back, see _step), accelerating at its a.
+        wci = w[ci]
+        out = (lane[ci] == self.ramp_lane[wci]) & self.through_merge[wci]
+        if out.any():
+            d_end = np.maximum(self.ramp_end[wci] - y[ci] - MERGE_END_MARGIN_M, 0.0)
+            t_end = (np.sqrt(v[ci] ** 2 + 2.0 * S[F_A, ci] * d_end) - v[ci]) / S[F_A, ci]
+            dur = np.where(out, np.clip(np.minimum(dur, 2.0 * t_end), 1.5, 10.0), dur)
         S[F_LCO, ci] = lane[ci]
         S[F_LANE, ci] = tgt
         S[F_LC, ci] = 1
