@@ -6,6 +6,7 @@ from __future__ import annotations
 import shutil
 from datetime import datetime
 
+import duckdb
 import pytest
 
 from pipelines.orchestration.eval_flow import RMSE_TOLERANCE_M, judge, reevaluate
@@ -23,9 +24,14 @@ def trained(clean_warehouse, tmp_path_factory):
 
 
 def _results(wh, run_id):
-    from trajmodel.runs import _query
-
-    return _query(wh, "select * from results where run_id = ? order by evaluated_utc, step", [run_id])
+    """Every eval.results row of ``run_id``, read from eval.duckdb as a user's SQL would (its catalog is ``eval``)."""
+    con = duckdb.connect(str(Warehouse(wh).eval_db_path), read_only=True)
+    try:
+        cur = con.execute("select * from eval.eval.results where run_id = ? order by evaluated_utc, step", [run_id])
+        cols = [d[0] for d in cur.description]
+        return [dict(zip(cols, r)) for r in cur.fetchall()]
+    finally:
+        con.close()
 
 
 def test_evaluation_with_no_models_fails_with_a_clear_message(clean_warehouse):
