@@ -32,6 +32,8 @@ from dataclasses import dataclass
 from importlib.metadata import version as package_version
 from pathlib import Path
 
+from pipelines.versions import sql_text  # standard library only, like this module
+
 SERVE_URL_FILE = "ngsim-serve.url"
 """Written into ``<warehouse>/.prefect`` by `ngsim serve` while its local server runs, so `ngsim etl` uses it."""
 DB_NAME = "prefect.db"
@@ -118,7 +120,7 @@ def _copy_db(source: Path, target: Path) -> None:
             check = dst.execute("pragma integrity_check").fetchall()
             if check != [("ok",)]:
                 raise sqlite3.DatabaseError(f"{source}: integrity check: {check[:3]}")
-            if not dst.execute("select version_num from alembic_version").fetchall():
+            if not dst.execute(sql_text("queries/prefect_migration")).fetchall():
                 raise sqlite3.DatabaseError(f"{source}: no migration recorded")
         finally:
             dst.close()

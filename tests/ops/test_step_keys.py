@@ -89,7 +89,8 @@ def test_every_code_file_of_a_step_reruns_it_and_every_later_one(tmp_path):
     not_etl = {"sql/meta/step_keys.sql"}  # written by the sequence itself
     not_etl |= {str(p.relative_to(root)) for p in (root / "sql").rglob("*.sql")
                 if p.parent.name == "eval" or p.name.startswith("eval_")}  # trajmodel's eval.duckdb
-    not_etl |= {f"sql/{n}.sql" for n in loaded_sql(root / "pipelines" / "sqlshell.py")}  # `ngsim sql` only
+    for outside in ("sqlshell.py", "orchestration/launch.py"):  # `ngsim sql`; the Prefect server's own database
+        not_etl |= {f"sql/{n}.sql" for n in loaded_sql(root / "pipelines" / outside)}
     assert every_sql - not_etl <= set().union(*rel.values())
     # named queries a module loads (sql/queries/) version the steps whose code runs them
     assert {"sql/queries/datasets_present.sql", "sql/queries/ingested_files.sql"} <= rel[INGEST]
