@@ -90,7 +90,8 @@ def main() -> None:
     for r in results:
         t = r.target
         unit = f" {t.unit}" if t.unit else ""
-        print(f"| {r.site} | {r.period} | {t.name} | {r.value:.3g}{unit} | {t.facts} | {t.section} | "
+        value = f"{r.value:.3g}{unit}" if np.isfinite(r.value) else "too few samples"
+        print(f"| {r.site} | {r.period} | {t.name} | {value} | {t.facts} | {t.section} | "
               f"{t.lo:.3g}-{t.hi:.3g} | {'pass' if r.passed else 'FAIL'} |")
     passed = sum(r.passed for r in results)
     print(f"\n{passed} of {len(results)} statistics within their band")

@@ -6,9 +6,9 @@
 - Rows sorted by Vehicle_ID then Frame_ID; frames contiguous per vehicle; Total_Frames = the vehicle's row count.
 - Global_Time (ms, UTC epoch) = the period's offset + 100 * Frame_ID.
 - Local_X/Local_Y: front centre, feet, with NGSIM's measurement errors (:class:`MeasurementErrors`, on unless
-  ``noise_ft`` is 0): a slow smooth position error, a small heavy-tailed per-frame jitter, short tracking glitches
-  and rare one-frame lateral mis-detections; v_Vel/v_Acc derived from the recorded positions (staircase speed,
-  acceleration clipped at +-11.2 ft/s², facts §0); Lane_ID from the recorded lateral position (so it flickers, facts
+  ``noise_ft`` is 0): a slow smooth position error, short tracking glitches and rare one-frame lateral
+  mis-detections; v_Vel derived from the recorded positions (a staircase) and v_Acc from v_Vel (clipped at
+  +-11.2 ft/s², facts §0); Lane_ID from the recorded lateral position (so it flickers, facts
   §4.1); and a per-vehicle bias of the detected front edge (so queued vehicles occasionally overlap). With ``noise_ft`` = 0
   every column is exact: v_Vel/v_Acc the simulated ones, Lane_ID from the true lateral position. Global_X/Y are a fixed rotation + offset of the recorded Local_X/Y.
 - Preceding/Following: the nearest recorded vehicle ahead/behind in the same Lane_ID in the same frame (0 =
@@ -74,14 +74,14 @@ def empty_frame() -> pl.DataFrame:
 @dataclass(frozen=True)
 class MeasurementErrors:
     """NGSIM's measurement errors, as added to the simulated positions (facts §4.3, §4.4). No source gives the
-    position error in feet (§4.4), so the amplitudes are fitted. The error has three parts:
+    position error in feet (§4.4), so the amplitudes are fitted. The longitudinal error has three parts:
 
     - a slow, smooth error (a second-order Gauss-Markov process, correlated over ``tau_s``): the bulk of the
       error in feet, which shifts a track without making it jerky (the video tracker's box drifts);
-    - a small per-frame jitter with heavy tails (Student-t): it is what v_Acc, a short second difference of the
-      recorded positions, turns into NGSIM's noisy accelerations and jerk (§4.3), while it hardly moves the
-      0.2-s displacements a constant-velocity prediction extrapolates;
-    - rare tracking glitches, the box jumping by N(0, ``glitch_ft``) for a few frames.
+    - tracking glitches, the box jumping by N(0, ``glitch_ft``) for a few frames: the staircase v_Vel turns each
+      into a step up and a step down, and v_Acc, the difference of v_Vel, into NGSIM's bursts of large
+      accelerations and jerk (§4.3);
+    - a per-vehicle bias of the detected front edge.
 
     ``noise_ft`` is the model's one amplitude knob: the std of the slow longitudinal error, and every other
     amplitude below (given for the default, DEFAULT_NOISE_FT) scales with it; 0 switches the model off. The
@@ -93,10 +93,6 @@ class MeasurementErrors:
     """Stationary std of the slow longitudinal position error, ft (0 switches the whole model off)."""
     tau_s: float = 2.0
     """Correlation time of the slow error (each of its two first-order stages), s."""
-    jitter_ft: float = 0.055
-    """Std of the per-frame longitudinal jitter, ft (at the default amplitude)."""
-    tail_df: float = 2.5
-    """Degrees of freedom of the jitter's Student-t distribution (heavy tails)."""
     lateral_ratio: float = 0.5
     """Std of the slow lateral error relative to the longitudinal one."""
     lateral_white_ft: float = 0.15
@@ -111,11 +107,14 @@ class MeasurementErrors:
     """Std of a per-vehicle constant offset of the detected front edge, ft (queued vehicles overlap now and then)."""
     hold_frames: int = 3
     """v_Vel is the recorded displacement over this many frames, held for as many frames (a staircase)."""
-    glitch_per_s: float = 0.2
+    glitch_per_s: float = 0.45
     """Rate of tracking glitches per vehicle and second: the detected box jumps by N(0, glitch_ft) for a few frames."""
-    glitch_ft: float = 0.6
-    acc_frames: int = 2
-    """v_Acc is the second difference of the recorded positions over this many frames either side."""
+    glitch_ft: float = 0.57
+    acc_frames: int = 1
+    """v_Acc is the central difference of the staircase v_Vel over this many frames either side: zero inside a step
+    of the staircase and a jump at each step, so that its jerk changes sign far less often than that of a second
+    difference of the positions, which changes sign at nearly every frame (facts §4.3: more than one sign change
+    in 75 % of 1-s windows)."""
     acc_clip_ft: float = 11.2
     """v_Acc saturates at this magnitude, ft/s² (facts §0)."""
 
@@ -134,7 +133,7 @@ class MeasurementErrors:
     def longitudinal(self, rng: np.random.Generator, n: int, n_vehicles: int, vid: np.ndarray) -> np.ndarray:
         """The error of Local_Y (ft) for n rows of vehicles `vid` (rows sorted by vehicle then frame)."""
         k = self.scale
-        return (_smooth(rng, n, self.noise_ft, self.tau_s) + _jitter(rng, n, k * self.jitter_ft, self.tail_df)
+        return (_smooth(rng, n, self.noise_ft, self.tau_s)
                 + rng.normal(0.0, k * self.bias_ft, n_vehicles)[vid] + _glitches(rng, n, self.glitch_per_s,
                                                                                  k * self.glitch_ft))
 
@@ -158,13 +157,6 @@ def _smooth(rng: np.random.Generator, n: int, sd: float, tau_s: float) -> np.nda
     warm = int(10 * tau_s / DT)
     e = lfilter([gain], [1.0, -2.0 * rho, rho * rho], rng.standard_normal(n + warm))
     return e[warm:]
-
-
-def _jitter(rng: np.random.Generator, n: int, sd: float, df: float) -> np.ndarray:
-    """Independent per-frame errors with std sd and Student-t(df) tails."""
-    if n == 0 or sd == 0:
-        return np.zeros(n)
-    return sd * rng.standard_t(df, n) / math.sqrt(df / (df - 2.0))
 
 
 def _glitches(rng: np.random.Generator, n: int, rate_per_s: float, sd_ft: float) -> np.ndarray:
@@ -197,10 +189,10 @@ def _staircase_speed(y_ft: np.ndarray, ids: np.ndarray, hold: int) -> np.ndarray
     return np.maximum(v, 0.0)
 
 
-def _second_difference(y_ft: np.ndarray, ids: np.ndarray, k: int) -> np.ndarray:
-    """v_Acc from the recorded positions: (y[t+k] - 2 y[t] + y[t-k]) / (k DT)², ft/s², with the offsets clamped to
-    each vehicle's first and last frame (rows sorted by vehicle then frame, contiguous frames)."""
-    n = len(y_ft)
+def _speed_difference(vel_ft: np.ndarray, ids: np.ndarray, k: int) -> np.ndarray:
+    """v_Acc from the recorded speeds: (v[t+k] - v[t-k]) / (2 k DT), ft/s², with the offsets clamped to each vehicle's
+    first and last frame (rows sorted by vehicle then frame, contiguous frames); 0 for a one-frame track."""
+    n = len(vel_ft)
     start = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
     end = np.r_[start[1:], n]
     first = np.repeat(start, end - start)
@@ -208,11 +200,8 @@ def _second_difference(y_ft: np.ndarray, ids: np.ndarray, k: int) -> np.ndarray:
     i = np.arange(n)
     lo = np.maximum(i - k, first)
     hi = np.minimum(i + k, last)
-    h1, h2 = (i - lo) * DT, (hi - i) * DT
-    ok = (h1 > 0) & (h2 > 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        a = 2.0 * ((y_ft[hi] - y_ft[i]) / np.where(ok, h2, 1.0) - (y_ft[i] - y_ft[lo]) / np.where(ok, h1, 1.0)) / np.where(ok, h1 + h2, 1.0)
-    return np.where(ok, a, 0.0)
+    span = (hi - lo) * DT
+    return np.where(span > 0, (vel_ft[hi] - vel_ft[lo]) / np.where(span > 0, span, 1.0), 0.0)
 
 
 def build_frame(trace: Trace, site: Site, period: Period, noise_ft: float, seed: int,
@@ -261,7 +250,7 @@ def build_frame(trace: Trace, site: Site, period: Period, noise_ft: float, seed:
     if me.on:
         lane = g.lane_of(local_x * FT, y_m)
         vel = np.round(_staircase_speed(local_y, ids, me.hold_frames), 2) + 0.0
-        a_ft = _second_difference(local_y, ids, me.acc_frames)
+        a_ft = _speed_difference(vel, ids, me.acc_frames)
         vacc = np.round(np.clip(a_ft, -me.acc_clip_ft, me.acc_clip_ft), 2) + 0.0
     else:
         lane = g.lane_of(x_m, y_m)

@@ -22,7 +22,23 @@ S1 = 3.5
 S1_SPEED = 20.0
 """The IDM's s1 term (Treiber et al. 2000: s* = s0 + s1 sqrt(v/v0) + v T, here with a fixed reference speed
 S1_SPEED, m/s): drivers keep longer time gaps in slow traffic than in fast traffic (facts §4.3: median net gap 2.55 s
-at 2-4 m/s, 1.5 s above 10 m/s) while standing close (standstill spacing ≈ 5.6 m, so s0 ≈ 1 m). Metres."""
+at 2-4 m/s, 1.5 s above 10 m/s) while standing close (standstill spacing ≈ 5.6 m: S0_MEAN, CREEP_SPEED). Metres."""
+
+SLOW_GAP = 1.3
+SLOW_GAP_SPEED = 9.0
+"""Drivers stretch their desired time gap in slow traffic: T(v) = T (1 + SLOW_GAP (1 - v / SLOW_GAP_SPEED)²) below
+SLOW_GAP_SPEED (m/s), T above it. Fitted to the US-101 net time gaps by speed bin (facts §4.3: median 2.55 s at
+2-4 m/s, 2.03 s at 4-6, 1.78 s at 6-8, 1.5 s above 10 m/s, with the spread growing as speed falls); since the gap
+v T(v) still falls to 0 with v, the standstill spacing is left to s0."""
+S0_MEAN = 0.4
+"""Mean standstill gap s0 of the drivers, m (front-to-front spacing at rest ≈ 5.6 m, facts §4.3, minus a car length).
+A driver's slow-traffic stretch of T scales with s0 / S0_MEAN: a driver who stands back further at rest also keeps
+back further in slow traffic, which spreads the gaps there (facts §4.3: interquartile range 1.48 s at 2-4 m/s,
+0.99 s at 10-14 m/s)."""
+CREEP_SPEED = 2.5
+"""Below this speed (m/s) the speed-dependent parts of the desired gap (the s1 term and the slow-traffic stretch of T)
+fade out linearly, so that a creeping queue closes up to its standstill spacing (facts §4.3: ≈ 5.6 m front to
+front) instead of keeping the s1 term's steep sqrt(v) share of a metre."""
 
 COOLNESS = 0.99
 """ACC model coolness factor c (Kesting, Treiber and Helbing 2010): how much the constant-acceleration
@@ -42,7 +58,10 @@ def idm(v, v0, T, s0, a, b, gap, dv, a_lead=None):
     if over.any():
         ro, ao, bo = ratio[over], a[over], b[over]
         free[over] = -bo * (1.0 - (1.0 / ro) ** (ao * DELTA / bo))
-    s_star = s0 + S1 * np.sqrt(np.minimum(v / S1_SPEED, 1.0)) + np.maximum(0.0, v * T + v * dv / (2.0 * np.sqrt(a * b)))
+    creep = np.minimum(v / CREEP_SPEED, 1.0)
+    slow = np.maximum(1.0 - v / SLOW_GAP_SPEED, 0.0)
+    T = T * (1.0 + SLOW_GAP * (s0 / S0_MEAN) * slow * slow * creep)
+    s_star = s0 + creep * S1 * np.sqrt(np.minimum(v / S1_SPEED, 1.0)) + np.maximum(0.0, v * T + v * dv / (2.0 * np.sqrt(a * b)))
     gap_c = np.maximum(gap, 0.05)
     a_idm = free - a * (s_star / gap_c) ** 2
     if a_lead is not None:
@@ -81,7 +100,7 @@ def draw_vehicles(rng: np.random.Generator, n: int, truck_share: float, time_gap
     v0 = np.clip(rng.normal(30.0, 4.0, n), 22.0, 38.0)
     T = np.clip(rng.lognormal(np.log(1.2), 0.4, n), 0.6, 3.2) * time_gap_factor
     # standstill gap: front-to-front spacing at rest ≈ 5.6 m (facts §4.3: rho_jam 180 veh/km/lane) minus a length
-    s0 = np.clip(rng.normal(0.8, 0.35, n), 0.3, 2.2)
+    s0 = np.clip(rng.normal(S0_MEAN, 0.3, n), 0.2, 2.0)
     a = np.clip(rng.lognormal(np.log(1.05), 0.3, n), 0.6, 2.0)
     b = np.clip(rng.lognormal(np.log(1.6), 0.3, n), 1.0, 3.0)
     v0[trucks] *= 0.85

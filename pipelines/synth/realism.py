@@ -137,12 +137,24 @@ def net_time_gaps(df: pl.DataFrame) -> pl.DataFrame:
     return s.select(v=pl.col("v_vel") * FT, gap=(pl.col("space_headway") - pl.col("lead_len")) / pl.col("v_vel"))
 
 
-def standstill_spacing(df: pl.DataFrame) -> float:
-    """Median front-to-front spacing (m) between stopped vehicles (both < 0.5 m/s) in the main lanes."""
+MIN_STOPPED_ROWS = 200
+"""Standstill spacing is a median over at least this many stopped rows (as the time-gap bins need 200 samples);
+with fewer it is NaN, which fails its band ('too few samples')."""
+
+
+def stopped_rows(df: pl.DataFrame) -> pl.DataFrame:
+    """Main-lane rows (Lane_ID <= 6) where the vehicle and its leader both move slower than 0.5 m/s, with
+    Space_Headway (ft)."""
     lead = df.select(pl.col("vehicle_id").alias("preceding"), "frame_id", pl.col("v_vel").alias("lead_v"))
-    s = df.filter((pl.col("preceding") > 0) & (pl.col("v_vel") * FT < 0.5) & (pl.col("lane_id") <= 6)).join(
+    return df.filter((pl.col("preceding") > 0) & (pl.col("v_vel") * FT < 0.5) & (pl.col("lane_id") <= 6)).join(
         lead, on=["preceding", "frame_id"]).filter(pl.col("lead_v") * FT < 0.5)
-    return float(s["space_headway"].median() * FT) if s.height else float("nan")
+
+
+def standstill_spacing(df: pl.DataFrame) -> float:
+    """Median front-to-front spacing (m) over the stopped rows (:func:`stopped_rows`); NaN with fewer than
+    MIN_STOPPED_ROWS of them."""
+    s = stopped_rows(df)
+    return float(s["space_headway"].median() * FT) if s.height >= MIN_STOPPED_ROWS else float("nan")
 
 
 def overlap_share(df: pl.DataFrame) -> float:
@@ -269,9 +281,7 @@ def period_results(df: pl.DataFrame, site: str, period: int) -> list[Result]:
             add(f"net time gap p50, {lo}-{hi} m/s", "§4.3", f"{q50} s", *_band(q50, 0.2), q, "s")
             iqr = b["gap"].quantile(0.75) - b["gap"].quantile(0.25)
             add(f"net time gap p75-p25, {lo}-{hi} m/s", "§4.3", f"{q75 - q25:.2f} s", *_band(q75 - q25, 0.3), iqr, "s")
-    sp = standstill_spacing(df)
-    if np.isfinite(sp):
-        add("standstill spacing, median", "§4.3", "≈5.6 m (CI 4.3-6.6)", 4.3, 6.6, sp, "m")
+    add("standstill spacing, median", "§4.3", "≈5.6 m (CI 4.3-6.6)", 4.3, 6.6, standstill_spacing(df), "m")
     acc = acceleration_stats(df)
     if site == "us-101":
         add("share of abs(v_Acc) > 3 m/s²", "§4.3", "8.99 %", 0.065, 0.115, acc["acc_over_3"])

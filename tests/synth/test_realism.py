@@ -55,6 +55,18 @@ def test_i80_stop_and_go(frames):
     assert v.min() < 3.5 and v.max() > 7.0, v
 
 
+def test_i80_merges_roll_in(frames):
+    # facts §2.2/§4.3: I-80 merges roll in at about 3.6 m/s and take a lead gap of 1.35 s and a lag gap of 1.68 s
+    # (medians). Simulator 2.1 merged from a crawl (0.2-0.9 m/s, lead gaps 5-18 s) because a stopped ramp vehicle
+    # never passes MOBIL's safety test in moving traffic. Tolerance on a 3-minute run of ~40 merges, some of them
+    # from a stop-and-go trough: speed >= 1.2 m/s, lead gap <= 4 s, lag gap 1.0-3.0 s.
+    m = realism.merges(frames["i-80"])
+    assert m.height >= 20, m.height
+    assert m["v"].median() >= 1.2, m["v"].median()
+    assert m["lead"].drop_nans().median() <= 4.0, m["lead"].drop_nans().median()
+    assert 1.0 <= m["lag"].drop_nans().median() <= 3.0, m["lag"].drop_nans().median()
+
+
 def test_lane_changes(frames):
     us = realism.period_results(frames["us-101"], "us-101", 0)
     i80 = realism.period_results(frames["i-80"], "i-80", 1)
@@ -73,12 +85,19 @@ def test_gaps_and_spacing(frames):
     us = realism.period_results(frames["us-101"], "us-101", 0)
     # facts §4.3 net time-gap medians by speed bin (tolerance ±30 %) and standstill spacing ≈5.6 m (CI 4.3-6.6,
     # widened to 4.0-7.2)
-    for lo, hi, (_, q50, _) in realism.TIME_GAP_BINS[1:]:
+    for lo, hi, (_, q50, _) in realism.TIME_GAP_BINS:
         name = f"net time gap p50, {lo}-{hi} m/s"
         got = [r.value for r in us if r.target.name == name]
         if got:
             assert q50 * 0.7 <= got[0] <= q50 * 1.3, (name, got[0])
+    # facts §4.3: the gaps are longer and more spread in slow traffic (interquartile range 1.48 s at 2-4 m/s against
+    # 0.99 s at 10-14 m/s, ratio 1.5; tolerance: ratio above 1.1, where drivers alike in slow traffic give about 1)
+    iqr = {r.target.name: r.value for r in us if "p75-p25" in r.target.name}
+    assert iqr["net time gap p75-p25, 2-4 m/s"] > 1.1 * iqr["net time gap p75-p25, 10-14 m/s"], iqr
+    # Both files have stopped traffic (I-80 17:00: stop-and-go, facts §2.2), enough of it for the spacing's median
+    # (realism.MIN_STOPPED_ROWS; with fewer the spacing is NaN and fails here too)
     for site, p in JOBS:
+        assert realism.stopped_rows(frames[site]).height >= realism.MIN_STOPPED_ROWS, site
         sp = realism.standstill_spacing(frames[site])
         assert 4.0 <= sp <= 7.2, (site, sp)
 
@@ -91,11 +110,13 @@ def test_i80_entry_lanes(frames):
 
 def test_measurement_error_statistics(frames):
     # facts §4.3: 8.99 % of US-101 records above 3 m/s² (tolerance 5-14 %); I-80 jerk above 15 m/s³ in 22.8 %
-    # (tolerance 14-32 %)
+    # (tolerance 14-32 %); more than one jerk sign change in 75 % of 1-s windows (tolerance 50-95 %: v_Acc from a
+    # second difference of noisy positions gives 98 %)
     us = realism.acceleration_stats(frames["us-101"])
     i80 = realism.acceleration_stats(frames["i-80"])
     assert 0.05 <= us["acc_over_3"] <= 0.14, us
     assert 0.14 <= i80["jerk_over_15"] <= 0.32, i80
+    assert 0.5 <= i80["sign_windows"] <= 0.95, i80
     # occasional overlaps, never many
     for site, _ in JOBS:
         assert realism.overlap_share(frames[site]) < 0.01
