@@ -53,7 +53,10 @@ heterogeneous desired speeds, log-normal lane-change durations; frame.py's measu
 mis-detections; v_Acc over +-2 frames), off-ramp traffic entering on the right-hand lanes, through traffic
 keeping off the auxiliary lane, a stronger left bias and acceleration noise, I-80 waves with a plateau.
 2.2: on-ramp merges: gap seeking on the acceleration lane, critical-gap acceptance, courtesy yielding at matched
-speed, short gaps relaxing after the merge, through traffic leaving I-80's lane 6 ahead of the merge)."""
+speed, short gaps relaxing after the merge, through traffic leaving I-80's lane 6 ahead of the merge; the desired
+time gap stretched in slow traffic and the standstill spacing closed up (model.py), v_Acc from the staircase v_Vel
+and tracking glitches instead of per-frame jitter (frame.py), I-80's HOV lane at shorter gaps, LC threshold 1.4,
+I-80 p2-p3 waves that hold standstill (sites.py))."""
 DT = 0.1
 """Time step = NGSIM frame, s (10 Hz)."""
 UPSTREAM_M = 100.0
