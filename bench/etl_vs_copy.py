@@ -21,6 +21,14 @@ Last measured (2 cores, `flock /work/coord/timing.lock .venv/bin/python bench/et
 - 2026-12-16 19:32-19:35, same code, load 1.31 before / 2.10 after: ETL 72.2 s + export 8.3 s vs copy 25.0 s
   (23.8 / 26.2 s): ratio 3.22, peak RSS 2.96 GB. The goal (<= 2) is not met; the changes did not move the ratio
   beyond the run-to-run noise (the copy itself was 22 % slower than at 18:24).
+- 2026-12-16 22:36-22:42, quiet window, both codes one after the other on the same raw files:
+  * main d7edfab (publish by line-number gather, one audit query with integer sorts, grid argsort and blocked
+    transpose, raw key check in the parse, uncompressed work files, hashing on threads), load 0.00 before / 1.86
+    after: ETL 52.8 s + export 7.4 s vs copy 24.8 s (24.8 / 24.8 s): ratio 2.43, peak RSS 3.04 GB. Re-run with
+    nothing changed: 2.8 s, 7 of 7 steps skipped, ngsim.duckdb not rewritten.
+  * session start db3eb74, load 1.40 / 2.51: ETL 65.0 s + export 8.2 s vs copy 21.2 s (20.4 / 22.1 s): ratio
+    3.45, peak RSS 3.17 GB.
+  ETL + export 73.1 -> 60.2 s (-18 %); the goal (<= 2) is still not met.
 """
 
 from __future__ import annotations
