@@ -22,6 +22,12 @@ data lines):
   which the server start (counted from its launch, now before the imports) 21 s and 22 s. An untimed run at load 2.2-2.5 (thread runner only, 18:40)
   took 30.3 s, server start 18 s; the parse tasks then ended 1.4 s after the flow began (24 s with the process
   pool at load 5).
+- 2026-12-16 22:38-22:40, after tidy11's server changes (one-run server settings, database template) and
+  etl11's stage speed-ups, load 1.86 before / 1.39 after (etl11's full-scale bench was preparing beside it),
+  62,456 lines (simulator 2.2): run 1 (no template: migrates, saves it) 23.2 s wall, server start 17 s; run 2
+  (fresh warehouse, database from the template) 13.1 s, server start 7 s. Same slot, one fixed 59,458-line raw
+  folder (/tmp/tidy11/ab.py): the session-start code db3eb74 28.9 s (server 21 s) vs this code with the
+  template 15.1 s (server 8 s).
 """
 
 from __future__ import annotations
