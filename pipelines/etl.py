@@ -35,7 +35,7 @@ from pipelines.ingest import (
 )
 from pipelines.memory import tune_process_memory
 from pipelines.publish import PUBLISH_SQL, publish_outputs
-from pipelines.rawfolder import IngestError, list_raw_files
+from pipelines.rawfolder import IngestError, list_raw_files, require_readable_file
 from pipelines.report import StageReport
 from pipelines.stages import STAGES, Stage
 from pipelines.stages.common import connect, sql_text
@@ -230,7 +230,10 @@ def listed_files(raw_dir: Path, names: Sequence[str] | None) -> list[Path]:
     for n in names:
         if not isinstance(n, str) or n != Path(n).name or n.startswith(".") or n in ("", ".."):
             raise IngestError(f"raw file {n!r}: expected a file name inside the raw folder {raw_dir}")
-    return [raw_dir / n for n in sorted(names)]
+    paths = [raw_dir / n for n in sorted(names)]
+    for p in paths:  # a listed FIFO or folder would hang or drop its dataset, as in list_raw_files
+        require_readable_file(p)
+    return paths
 
 
 def unchanged_run(wh: Warehouse, keys: dict[str, str]) -> EtlResult | None:

@@ -481,8 +481,9 @@ class ParsedTrajectory(RawTrajectory):
 
 def _require_unique_lines(rows: pl.DataFrame, name: str) -> None:
     """IngestError unless ``rows`` (one parsed file) hold one source_file and distinct line numbers."""
-    if rows.height and rows["source_file"].n_unique() != 1:
-        raise IngestError(f"{name}: the parsed rows carry {rows['source_file'].n_unique()} file names; expected one")
+    if rows.height and (rows["source_file"].n_unique() != 1 or rows["source_file"][0] != name):
+        found = rows["source_file"].unique().sort().head(3).to_list()
+        raise IngestError(f"{name}: the parsed rows carry the file names {found}; expected only {name!r}")
     if rows["line_number"].n_unique() != rows.height:
         repeated = rows.filter(pl.col("line_number").is_duplicated())["line_number"].unique().sort().head(5)
         raise IngestError(f"{name}: rows fail the raw.trajectories schema (schemas/raw.py): line numbers "

@@ -72,8 +72,8 @@ def _positions(table: pl.DataFrame, lines: np.ndarray, name: str, dataset: int) 
     first line it lacks."""
     have = table["line_number"].to_numpy()
     top = int(max(have.max(initial=0), lines.max(initial=0))) + 1
-    row_of = np.full(top, -1, dtype=np.int64)
-    row_of[have] = np.arange(have.size, dtype=np.int64)
+    row_of = np.full(top, -1, dtype=np.int32)  # one dataset's rows: fewer than 2**31; half the memory of int64
+    row_of[have] = np.arange(have.size, dtype=np.int32)
     rows = row_of[lines]
     if rows.size and rows.min() < 0:
         missing = int(lines[np.argmax(rows < 0)])

@@ -111,7 +111,7 @@ def _copy_db(source: Path, target: Path) -> None:
     file ``target`` in rollback-journal mode (Prefect sets its own journal mode when it opens it). sqlite3.Error
     unless the copy passes SQLite's integrity check and holds a migrated Prefect database (its alembic_version):
     a damaged or truncated file is never passed on."""
-    src = sqlite3.connect(f"file:{source}?mode=ro", uri=True)
+    src = sqlite3.connect(Path(source).resolve().as_uri() + "?mode=ro", uri=True)  # %, #, ? escaped
     try:
         dst = sqlite3.connect(target)
         try:

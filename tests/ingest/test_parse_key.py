@@ -30,15 +30,22 @@ def parsed_rows(tmp_path) -> pl.DataFrame:
 
 
 def test_repeated_line_numbers_are_named(parsed_rows):
-    _require_unique_lines(parsed_rows, "f.txt")
+    name = parsed_rows["source_file"][0]
+    _require_unique_lines(parsed_rows, name)
     twice = parsed_rows.with_columns(pl.when(pl.col("line_number") == 4).then(3).otherwise(pl.col("line_number"))
                                      .alias("line_number"))
-    with pytest.raises(IngestError, match=r"f\.txt: .*line numbers \[3\] occur more than once"):
-        _require_unique_lines(twice, "f.txt")
+    with pytest.raises(IngestError, match=r"line numbers \[3\] occur more than once"):
+        _require_unique_lines(twice, name)
 
 
 def test_two_file_names_in_one_parse_are_refused(parsed_rows):
     other = parsed_rows.with_columns(pl.when(pl.col("line_number") == 1).then(pl.lit("other.txt"))
                                      .otherwise(pl.col("source_file")).alias("source_file"))
-    with pytest.raises(IngestError, match="2 file names"):
-        _require_unique_lines(other, "f.txt")
+    name = parsed_rows["source_file"][0]
+    with pytest.raises(IngestError, match=r"file names \['other.txt', .*expected only"):
+        _require_unique_lines(other, name)
+
+
+def test_rows_named_for_another_file_are_refused(parsed_rows):
+    with pytest.raises(IngestError, match=r"f\.txt: the parsed rows carry the file names .*expected only 'f\.txt'"):
+        _require_unique_lines(parsed_rows, "f.txt")

@@ -200,3 +200,12 @@ def test_a_damaged_database_is_not_saved_as_the_template(tmp_path, cache):
     launch.save_template_db(launch.LocalServer(None, "", home, 0.0))
     assert not launch.template_db().exists()
     assert not any(launch.template_db().parent.iterdir())  # no temporary copy left either
+
+
+@pytest.mark.parametrize("folder", ["my#wh", "a?b", "100%"])
+def test_a_database_whose_path_reads_as_a_uri_is_copied_and_nothing_is_left_beside_it(tmp_path, folder):
+    (tmp_path / folder).mkdir()
+    _db(tmp_path / folder / "prefect.db")
+    launch._copy_db(tmp_path / folder / "prefect.db", tmp_path / "copy.db")
+    assert _rows(tmp_path / "copy.db") == [(0,), (1,), (2,)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([folder, "copy.db"])  # no stray database

@@ -3,6 +3,7 @@ or by the run itself; the step keys and the ingest plan use that one listing."""
 
 from __future__ import annotations
 
+import os
 import shutil
 
 import pytest
@@ -46,3 +47,12 @@ def test_a_listed_name_outside_the_raw_folder_is_refused(tmp_path, name):
 def test_a_listed_file_that_went_away_is_named(tmp_path):
     with pytest.raises(IngestError, match=r"gone.txt: cannot be read .*listed in the raw folder"):
         etl.input_digests([tmp_path / "gone.txt"])
+
+
+def test_a_listed_name_that_is_not_a_regular_file_is_refused_before_anything_reads_it(tmp_path):
+    os.mkfifo(tmp_path / "pipe.txt")  # reading it would block the run forever
+    (tmp_path / "folder.txt").mkdir()
+    with pytest.raises(IngestError, match=r"pipe.txt is not a regular file"):
+        etl.listed_files(tmp_path, ["pipe.txt"])
+    with pytest.raises(IngestError, match=r"folder.txt is a folder"):
+        etl.listed_files(tmp_path, ["folder.txt"])
