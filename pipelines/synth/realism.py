@@ -137,6 +137,9 @@ def net_time_gaps(df: pl.DataFrame) -> pl.DataFrame:
     return s.select(v=pl.col("v_vel") * FT, gap=(pl.col("space_headway") - pl.col("lead_len")) / pl.col("v_vel"))
 
 
+MIN_MERGES = 5
+"""Merges an I-80 file needs for its merge medians (speed, accepted gaps)."""
+
 MIN_STOPPED_ROWS = 200
 """Standstill spacing is a median over at least this many stopped rows (as the time-gap bins need 200 samples);
 with fewer it is NaN, which fails its band ('too few samples')."""
@@ -257,11 +260,13 @@ def period_results(df: pl.DataFrame, site: str, period: int) -> list[Result]:
             add("entry share of lane 1 (HOV)", "§2.2", "24.7 %", 0.20, 0.30, (entry["lane_id"] == 1).mean())
             for ln in range(2, 7):
                 add(f"entry share of lane {ln}", "§2.2", "13.8-16.2 %", 0.11, 0.19, (entry["lane_id"] == ln).mean())
-        m = merges(df)
-        if m.height >= 5:
-            add("merge speed, median", "§2.2", "≈3.6 m/s", 2.5, 4.7, m["v"].median(), "m/s")
-            add("accepted lead gap, median", "§4.3", "1.35 s [1.15, 1.52]", 0.95, 1.75, m["lead"].drop_nans().median(), "s")
-            add("accepted lag gap, median", "§4.3", "1.68 s [1.47, 1.87]", 1.2, 2.2, m["lag"].drop_nans().median(), "s")
+        m = merges(df)  # fewer than MIN_MERGES merges: NaN medians, which fail their bands ('too few samples')
+        enough = m.height >= MIN_MERGES
+        add("merge speed, median", "§2.2", "≈3.6 m/s", 2.5, 4.7, m["v"].median() if enough else np.nan, "m/s")
+        add("accepted lead gap, median", "§4.3", "1.35 s [1.15, 1.52]", 0.95, 1.75,
+            m["lead"].drop_nans().median() if enough else np.nan, "s")
+        add("accepted lag gap, median", "§4.3", "1.68 s [1.47, 1.87]", 1.2, 2.2,
+            m["lag"].drop_nans().median() if enough else np.nan, "s")
         ramp = df.filter(pl.col("lane_id") == 7)
         if ramp.height:
             add("ramp-lane median speed", "§2.2", "2.5-2.8 m/s", 1.8, 3.5, ramp["v_vel"].median() * FT, "m/s")

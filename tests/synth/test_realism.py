@@ -59,11 +59,12 @@ def test_i80_merges_roll_in(frames):
     # facts §2.2/§4.3: I-80 merges roll in at about 3.6 m/s and take a lead gap of 1.35 s and a lag gap of 1.68 s
     # (medians). Simulator 2.1 merged from a crawl (0.2-0.9 m/s, lead gaps 5-18 s) because a stopped ramp vehicle
     # never passes MOBIL's safety test in moving traffic. Tolerance on a 3-minute run of ~40 merges, some of them
-    # from a stop-and-go trough: speed >= 1.2 m/s, lead gap <= 4 s, lag gap 1.0-3.0 s.
+    # from a stop-and-go trough: speed >= 1.6 m/s, lead gap <= 3.5 s, lag gap 1.0-3.0 s (simulator 2.2 on this run,
+    # seeds 0/1: 41-42 merges, 2.0-2.1 m/s, lead 2.1-2.8 s, lag 2.7-2.9 s).
     m = realism.merges(frames["i-80"])
     assert m.height >= 20, m.height
-    assert m["v"].median() >= 1.2, m["v"].median()
-    assert m["lead"].drop_nans().median() <= 4.0, m["lead"].drop_nans().median()
+    assert m["v"].median() >= 1.6, m["v"].median()
+    assert m["lead"].drop_nans().median() <= 3.5, m["lead"].drop_nans().median()
     assert 1.0 <= m["lag"].drop_nans().median() <= 3.0, m["lag"].drop_nans().median()
 
 
@@ -88,8 +89,8 @@ def test_gaps_and_spacing(frames):
     for lo, hi, (_, q50, _) in realism.TIME_GAP_BINS:
         name = f"net time gap p50, {lo}-{hi} m/s"
         got = [r.value for r in us if r.target.name == name]
-        if got:
-            assert q50 * 0.7 <= got[0] <= q50 * 1.3, (name, got[0])
+        assert got, f"{name}: no value (fewer gaps in the bin than the statistic needs)"
+        assert q50 * 0.7 <= got[0] <= q50 * 1.3, (name, got[0])
     # facts §4.3: the gaps are longer and more spread in slow traffic (interquartile range 1.48 s at 2-4 m/s against
     # 0.99 s at 10-14 m/s, ratio 1.5; tolerance: ratio above 1.1, where drivers alike in slow traffic give about 1)
     iqr = {r.target.name: r.value for r in us if "p75-p25" in r.target.name}

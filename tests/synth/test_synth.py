@@ -266,10 +266,11 @@ def test_geometry_matches_site(clean):
         assert ramp["local_y"].min() >= s.ramp_span_ft[0] - 1 and ramp["local_y"].max() <= s.ramp_span_ft[1] + 1
 
 
-def test_deterministic():
-    a = simulate_period("us-101", 1, 0.1, 42)
-    b = simulate_period("us-101", 1, 0.1, 42)
-    c = simulate_period("us-101", 1, 0.1, 43)
+@pytest.mark.parametrize("site", ["us-101", "i-80"])  # I-80: the ramp merges into a through lane (its own rules)
+def test_deterministic(site):
+    a = simulate_period(site, 1, 0.3, 42)
+    b = simulate_period(site, 1, 0.3, 42)
+    c = simulate_period(site, 1, 0.3, 43)
     assert a.equals(b)
     assert not a.equals(c)
 
