@@ -128,20 +128,25 @@ def _copy_db(source: Path, target: Path) -> None:
         src.close()
 
 
+def _install_copy(source: Path, target: Path) -> bool:
+    """:func:`_copy_db` into a temporary name beside ``target``, then renamed, so ``target`` is whole or as it
+    was; False (and no temporary file left) when the source is unreadable or fails the checks."""
+    tmp = target.with_name(f"{target.name}.{os.getpid()}.tmp")
+    try:
+        _copy_db(source, tmp)
+        os.replace(tmp, target)
+        return True
+    except (OSError, sqlite3.Error):
+        tmp.unlink(missing_ok=True)
+        return False
+
+
 def _from_template(db: Path) -> bool:
     """Puts a copy of the template at ``db`` (a fresh home); False when there is no usable template. The copy
     is made with SQLite's backup API into a temporary name and renamed, so ``db`` is whole or absent."""
     template = template_db()
-    if not template.is_file():
-        return False
-    tmp = db.with_name(f"{db.name}.{os.getpid()}.tmp")
-    try:
-        _copy_db(template, tmp)
-        os.replace(tmp, db)
-        return True
-    except (OSError, sqlite3.Error):
-        tmp.unlink(missing_ok=True)
-        return False  # an unreadable or damaged template: the server migrates its database itself, saves anew
+    # an unreadable or damaged template: the server migrates its database itself and saves a new one
+    return template.is_file() and _install_copy(template, db)
 
 
 def save_template_db(server: LocalServer) -> None:
@@ -149,13 +154,11 @@ def save_template_db(server: LocalServer) -> None:
     the template; best effort: a cache that cannot be written only costs the next fresh warehouse its
     migrations."""
     template = template_db()
-    tmp = template.with_name(f"{template.name}.{os.getpid()}.tmp")
     try:
         template.parent.mkdir(parents=True, exist_ok=True)
-        _copy_db(server.home / DB_NAME, tmp)
-        os.replace(tmp, template)
-    except (OSError, sqlite3.Error):
-        tmp.unlink(missing_ok=True)
+    except OSError:
+        return
+    _install_copy(server.home / DB_NAME, template)
 
 
 def launch(home: Path, port: int | None = None, for_one_run: bool = False) -> LocalServer:
