@@ -5,8 +5,8 @@ its own local Prefect server included: the bound is 30 s on a quiet 2-core machi
 
 The six simulator files (``--minutes`` each, every n-th vehicle kept, n chosen for about ``--rows`` data lines
 in all, as the ops tests' fixture) are written once (not timed). Each run is ``ngsim etl`` into a fresh warehouse, in a fresh PREFECT_HOME with no
-PREFECT_API_URL, so it starts (and stops) its own server. The user cache (XDG_CACHE_HOME) is a fresh folder of
-the bench: run 1 is a machine's first run (its server migrates a fresh database and saves it as the template,
+PREFECT_API_URL, so it starts (and stops) its own server. ngsim's cache folder (NGSIM_CACHE_DIR) is a fresh
+folder of the bench: run 1 is a machine's first run (its server migrates a fresh database and saves it as the template,
 pipelines/orchestration/launch.py), later runs are a fresh warehouse on a machine that ran ngsim before (their
 database starts from the template). Printed: rows, wall seconds per run, the server's own start time as ngsim
 reports it, whether a template was there, and the 1-minute load average before and after (the machine is shared).
@@ -78,7 +78,7 @@ def main() -> None:
             wh, home = Path(tmp) / f"wh{run}", Path(tmp) / f"prefect-home{run}"
             env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_PROFILE")}
             env["PREFECT_HOME"] = str(home)
-            env["XDG_CACHE_HOME"] = str(Path(tmp) / "cache")
+            env["NGSIM_CACHE_DIR"] = str(Path(tmp) / "cache")
             template = any((Path(tmp) / "cache").rglob("prefect-*.db"))
             load_before = os.getloadavg()[0]
             t0 = time.perf_counter()

@@ -88,12 +88,14 @@ def etl(
 ) -> None:
     """Run the ngsim-etl flow in-process: ingest, stages, validated Parquet splits."""
     from pipelines.orchestration.launch import launch_early, stop_process
-    from pipelines.rawfolder import IngestError, list_raw_files
+    from pipelines.rawfolder import IngestError, list_raw_files, raw_layouts
 
-    # the raw folder is listed once, before anything starts (a missing, empty or unreadable one is told at
-    # once); the local Prefect server (if one is needed) starts next, while Prefect and the pipeline are imported
+    # the raw folder is listed once, before anything starts (a missing, empty or unreadable one, or a file in no
+    # NGSIM layout, is told at once); the local Prefect server (if one is needed) starts next, while Prefect and
+    # the pipeline are imported
     try:
         files = list_raw_files(raw)
+        raw_layouts(files)
     except IngestError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1)

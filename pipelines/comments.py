@@ -105,7 +105,7 @@ def comments(con: duckdb.DuckDBPyConnection) -> list[tuple[str, str, str | None,
             continue
         out.append((kind, name, None, text or _plain(model.__doc__)))
         schemas_of = [m.to_schema().columns for m in COLUMN_MODELS.get(name, (model,) if model else ())]
-        for (col,) in con.execute(sql_text("queries/table_columns"), {"schema": schema, "table": table}).fetchall():
+        for col, _ in con.execute(sql_text("queries/table_columns"), {"schema": schema, "table": table}).fetchall():
             field = next((c for columns in schemas_of for key, c in columns.items()
                           if key == col or (c.regex and re.fullmatch(key, col))), None)
             if field is not None:

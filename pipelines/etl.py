@@ -12,6 +12,9 @@ the step before it (:func:`step_keys`). After a step succeeds, its key, the tabl
 recorded in ``meta.step_keys`` inside the very DuckDB file being built, so the record is published (or lost)
 together with the tables it describes. A re-run skips a step only when the recorded key matches and its tables
 exist. The published ``data_version`` is the publish step's key, so it too changes with any input or code.
+When the published file records every step with its current key, nothing is copied: the run is reported from
+that record, and damaged splits are written again from the published file opened read-only
+(:func:`finish_recorded`).
 """
 
 from __future__ import annotations
@@ -178,6 +181,15 @@ def stage_step(stage: Stage, db_path: Path, config: EtlConfig, key: str) -> Step
     return StepResult(stage.name, [report], key)
 
 
+def republish_step(warehouse_dir: Path, config: EtlConfig, key: str) -> StepResult:
+    """The Parquet splits written again from the published ngsim.duckdb, opened read-only, whose record of the
+    publish step already holds ``key`` (its tables, view and comments are final): the database is not copied,
+    rewritten or renamed; ``splits/<data version>/`` is replaced whole."""
+    wh = Warehouse(warehouse_dir)
+    reports = publish_outputs(wh.db_path, wh, config, key[:DATA_VERSION_CHARS], read_only=True)
+    return StepResult(PUBLISH, reports, key)
+
+
 def publish_step(db_path: Path, warehouse_dir: Path, config: EtlConfig, key: str) -> StepResult:
     """The Parquet splits, published as ``splits/<data version>/`` unless the same key was published."""
     wh = Warehouse(warehouse_dir)
@@ -205,6 +217,9 @@ class Runner:
 
     def publish(self, db_path: Path, warehouse_dir: Path, config: EtlConfig, key: str) -> StepResult:
         return publish_step(db_path, warehouse_dir, config, key)
+
+    def republish(self, warehouse_dir: Path, config: EtlConfig, key: str) -> StepResult:
+        return republish_step(warehouse_dir, config, key)
 
 
 def input_digests(files: list[Path]) -> list[list[str]]:
@@ -236,22 +251,45 @@ def listed_files(raw_dir: Path, names: Sequence[str] | None) -> list[Path]:
     return paths
 
 
-def unchanged_run(wh: Warehouse, keys: dict[str, str]) -> EtlResult | None:
-    """The run, when every step is recorded in the published file with its current key and the splits are
-    there: reported from that record, without copying or publishing the DuckDB file again. None otherwise."""
+def recorded_run(wh: Warehouse, keys: dict[str, str]) -> list[StepResult] | None:
+    """Every step as the published ngsim.duckdb records it, when each is recorded there with its current key
+    and its tables exist (nothing to build); None otherwise."""
     if not wh.db_path.exists():
         return None
+    steps = []
     try:
-        wh.current_splits()
-        steps = []
         for name, key in keys.items():
             reports = cached_reports(wh.db_path, name, key)
             if reports is None:
                 return None
             steps.append(StepResult(name, reports, key, skipped=True))
-    except (WarehouseError, duckdb.Error):
-        return None  # a missing split folder or an unreadable file: rebuild
-    return EtlResult(steps)
+    except duckdb.Error:
+        return None  # an unreadable file: rebuild
+    return steps
+
+
+def finish_recorded(steps: list[StepResult], damaged_splits: list[str], wh: Warehouse, config: EtlConfig,
+                    runner: Runner) -> EtlResult:
+    """The run when the published ngsim.duckdb already holds every step with its current key: reported from
+    that record. When the published splits are damaged, or are not the version this database records (a
+    publish interrupted between the two renames), they are written again from the published database, read
+    only: the database itself is neither copied nor renamed (caller holds its writer lock)."""
+    reports = [r for s in steps for r in s.reports]
+    version = steps[-1].key[:DATA_VERSION_CHARS]
+    manifest, _ = integrity.published_manifest(wh)
+    if not damaged_splits and (manifest or {}).get("data_version") == version:
+        audit.enforce(reports, config.strict)
+        return EtlResult(steps)
+    result = EtlResult()
+    if damaged_splits:
+        damage = integrity.damage_report([], damaged_splits)
+        print("\n".join(f"warning: {note}" for note in damage.notes))
+        result.steps.append(StepResult(integrity.VERIFY_STAGE, [damage], ""))
+    integrity.check_datasets(wh.db_path, wh, config.allow_partial)
+    audit.enforce(reports, config.strict)
+    result.steps += steps[:-1]
+    result.steps.append(runner.republish(wh.root, config, steps[-1].key))
+    return result
 
 
 def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: Runner | None = None,
@@ -274,10 +312,10 @@ def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: 
         with wh.lock("ngsim.duckdb", wait=False):
             # the published files are checked against the manifest's checksums before any skip is trusted
             damaged_db, damaged_splits = integrity.published_damage(wh)
-            unchanged = None if damaged_db or damaged_splits else unchanged_run(wh, keys)
-        if unchanged is not None:
-            audit.enforce(unchanged.reports, config.strict)
-            return unchanged
+            recorded = None if damaged_db else recorded_run(wh, keys)
+            if recorded is not None:
+                entered = True
+                return finish_recorded(recorded, damaged_splits, wh, config, runner)
         if damaged_db or damaged_splits:
             damage = integrity.damage_report(damaged_db, damaged_splits)
             print("\n".join(f"warning: {note}" for note in damage.notes))

@@ -31,16 +31,10 @@ import polars as pl
 from pandera.errors import SchemaError, SchemaErrors
 
 from pipelines.config import EtlConfig
-from pipelines.layouts import (
-    POLARS_TYPES,
-    Layout,
-    check_bounds,
-    detect_layout,
-    parse_lines,
-    read_clean,
-    read_lines,
+from pipelines.layouts import POLARS_TYPES, check_bounds, parse_lines, read_clean, read_lines
+from pipelines.rawfolder import (
+    HEAD_BYTES, IngestError, Layout, detect_layout, list_raw_files, raw_layouts, require_readable_file,
 )
-from pipelines.rawfolder import IngestError, list_raw_files, require_readable_file
 from pipelines.report import StageReport
 from pipelines.stages.common import connect, sql_text
 from pipelines.versions import code_files, code_hash
@@ -75,7 +69,6 @@ INGEST_VERSION = code_hash(code_files(__name__))[:16]
 logged by other parser code is parsed again."""
 
 CHUNK_LINES = 1_000_000  # lines typed at a time: bounds the memory of the text fields of a big combined CSV
-HEAD_BYTES = 64 * 1024
 
 _PDT = timezone(timedelta(hours=-7))
 NOMINAL_START: dict[int, datetime] = {
@@ -434,13 +427,13 @@ def parse_files(files: list[Path], work_dir: Path, config: EtlConfig = EtlConfig
 # -- load (the single writer) --------------------------------------------------------------------------------
 _TABLES = {"raw.trajectories": RAW_COLUMNS, "raw.rejects": REJECT_COLUMNS, "raw.ingest_log": INGEST_LOG_COLUMNS}
 """The raw tables and their column contract (schemas.raw); the DDL of each is ``sql/raw/<table>.sql``."""
-RAW_SQL = tuple(f"raw/{t.split('.')[1]}" for t in _TABLES)
-"""The SQL files of the raw tables (they version the ingest step, pipelines.etl.step_code)."""
+RAW_SQL = ("raw/trajectories", "raw/rejects", "raw/ingest_log")
+"""The SQL files of the raw tables, in the order of _TABLES (they version the ingest step, pipelines.etl.step_code)."""
 
 
 def _table_columns(con: duckdb.DuckDBPyConnection, table: str) -> dict[str, str] | None:
     schema, name = table.split(".")
-    got = con.execute(sql_text("queries/ingest_table_columns"), {"schema": schema, "table": name}).fetchall()
+    got = con.execute(sql_text("queries/table_columns"), {"schema": schema, "table": name}).fetchall()
     return dict(got) if got else None
 
 
@@ -612,12 +605,8 @@ def plan_ingest(files: list[Path], db_path: Path, config: EtlConfig = EtlConfig(
     fraction is parsed again, and refused as it would be on its first ingest). Catches, before any parsing, a
     layout that is unknown and FHWA file names that are not the six or that name one period twice."""
     owners: dict[int, list[str]] = {}
-    for p in files:
-        with open(p, "rb") as fh:
-            head = fh.read(HEAD_BYTES)
-        if not head.strip():
-            raise IngestError(f"{p.name}: the file is empty ({p.stat().st_size} bytes); expected NGSIM trajectory rows")
-        if detect_layout(p.name, head).name != "datagov-csv":
+    for p, layout in raw_layouts(files).items():
+        if layout.name != "datagov-csv":
             owners.setdefault(dataset_for_name(p.name), []).append(p.name)
     _dataset_owners(owners)
 

@@ -78,7 +78,7 @@ def table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, dict]:
     for schema, table in tables:
         if schema in UNCHECKED_SCHEMAS:
             continue
-        cols = [c for (c,) in con.execute(sql_text("queries/table_columns"),
+        cols = [c for c, _ in con.execute(sql_text("queries/table_columns"),
                                           {"schema": schema, "table": table}).fetchall()]
         rows, total = con.execute(
             f"select count(*), coalesce(sum(hash({', '.join(map(_quote, cols))})::hugeint), 0)::varchar "

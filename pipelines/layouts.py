@@ -1,4 +1,5 @@
-"""The three raw NGSIM layouts: how to recognise each, split its lines into fields and type the fields.
+"""The three raw NGSIM layouts: split each one's lines into fields and type the fields (which layout a file is
+in: :func:`pipelines.rawfolder.detect_layout`).
 
 - ``fhwa-txt``: FHWA ``trajectories-*.txt``, 18 numeric fields separated by runs of blanks, no header
   (SOURCES.md, after sisl/NGSIM.jl).
@@ -14,16 +15,15 @@ typed row or at least one reject (file, line, column, value, reason); blank line
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import duckdb
 import numpy as np
 import polars as pl
 
-from pipelines.rawfolder import IngestError
+from pipelines.rawfolder import IngestError, Layout, expected_layouts
 from pipelines.stages.common import connect
-from schemas.raw import DATAGOV_HEADER, FHWA_HEADER, FREEWAY_LOCATIONS, LAYOUTS, RANGES, SOURCE_COLUMNS
+from schemas.raw import DATAGOV_HEADER, FHWA_HEADER, FREEWAY_LOCATIONS, RANGES, SOURCE_COLUMNS
 
 
 POLARS_TYPES: dict[str, pl.DataType] = {
@@ -44,80 +44,6 @@ arterials, whose rows are skipped and counted. Any other value is a reject: a ga
 location to skip."""
 REPLACEMENT_CHAR = "\ufffd"  # what the lossy UTF-8 reader puts in place of an invalid byte
 LINE_PREVIEW = 300
-
-
-@dataclass(frozen=True)
-class Layout:
-    """A recognised layout: its name, its columns in file order (contract names; 'location' for the combined
-    CSV's Location) with their spelling in the file, and whether line 1 is a header."""
-
-    name: str
-    columns: tuple[str, ...]
-    spelled: tuple[str, ...]
-    has_header: bool
-
-
-def expected_layouts() -> str:
-    return "; ".join(f"{k} ({v})" for k, v in LAYOUTS.items())
-
-
-def _contract_name(header_name: str) -> str:
-    return header_name.strip().strip('"').strip().lower()
-
-
-_FHWA_NAMES = [_contract_name(c) for c in FHWA_HEADER]
-_DATAGOV_NAMES = [_contract_name(c) for c in DATAGOV_HEADER]
-
-
-def _is_number(token: str) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
-
-
-def detect_layout(name: str, head: bytes) -> Layout:
-    """The layout of a file from its first bytes (a few kB suffice); IngestError for an empty file, a header
-    that is not UTF-8, or a layout that is none of the three."""
-    if head.startswith(b"\xef\xbb\xbf"):
-        head = head[3:]
-    first_lines = head.split(b"\n")
-    if len(first_lines) > 1:
-        first_lines = first_lines[:-1]  # the last piece may be cut mid-line or mid-character
-    lines: list[tuple[int, str]] = []
-    for number, raw in enumerate(first_lines[:50], start=1):
-        try:
-            text = raw.decode("utf-8").strip()
-        except UnicodeDecodeError as e:
-            if not lines:
-                raise IngestError(
-                    f"{name}: line {number}, byte {e.start + 1}: bytes that are not valid UTF-8 "
-                    f"(expected UTF-8 text in one of the layouts: {expected_layouts()})"
-                ) from None
-            continue
-        if text:
-            lines.append((number, text))
-    if not lines:
-        raise IngestError(f"{name}: the file is empty (no data lines); expected one of: {expected_layouts()}")
-    number, first = lines[0]
-    if "," in first and any(c.isalpha() for c in first.replace("e", "").replace("E", "")):
-        spelled = [c.strip().strip('"').strip() for c in first.split(",")]
-        names = [c.lower() for c in spelled]
-        for layout_name, wanted in (("fhwa-csv", _FHWA_NAMES), ("datagov-csv", _DATAGOV_NAMES)):
-            if len(names) == len(wanted) and set(names) == set(wanted):
-                return Layout(layout_name, tuple(names), tuple(spelled), has_header=True)
-        raise IngestError(
-            f"{name}: unknown layout: line {number} is a header of {len(names)} columns "
-            f"({', '.join(spelled[:30])}) that matches no known layout; expected one of: {expected_layouts()}"
-        )
-    counts = [len(t.split()) for _, t in lines if "," not in t and all(_is_number(x) for x in t.split())]
-    if counts and max(set(counts), key=counts.count) == len(FHWA_HEADER):
-        return Layout("fhwa-txt", tuple(_FHWA_NAMES), tuple(FHWA_HEADER), has_header=False)
-    raise IngestError(
-        f"{name}: unknown layout: line {number} starts {first[:80]!r} ({len(first.split())} whitespace-separated "
-        f"fields, {first.count(',') + 1} comma-separated); expected one of: {expected_layouts()}"
-    )
 
 
 def read_lines(data: bytes, name: str) -> pl.DataFrame:

@@ -164,14 +164,17 @@ def _vehicle_offsets(tracks: pl.DataFrame) -> pl.DataFrame:
 ROW_GROUP_ROWS = 1 << 20
 
 
-def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, version: str) -> list[StageReport]:
+def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, version: str,
+                    read_only: bool = False) -> list[StageReport]:
     """Writes, validates and publishes ``splits/<version>/`` (``version``: the data version); also leaves splits.tracks (a view) in the
     DuckDB file for SQL inspection. Returns its report (samples, track rows and vehicles per split).
+    ``read_only``: ``db_path`` is the published file, opened read-only, which has the view and the comments
+    already (only the splits are written again, :func:`pipelines.etl.republish_step`).
 
     One dataset at a time: its samples and tracks are read, validated and appended to the three splits'
     files, so the memory held is one dataset's rows and nothing is read back."""
     timer = Timer()
-    with connect(db_path) as con:
+    with connect(db_path, read_only=read_only) as con:
         for table in ("splits.samples", "splits.sample_rows", "splits.vehicles", "staging.trajectories",
                       "features.maneuvers", "features.neighbour_grid"):
             require_table(con, table, "publish")
@@ -248,8 +251,9 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
             raise
         finally:
             writer.shutdown(wait=True)
-        con.execute(f"create or replace view splits.tracks as {sql_text(PUBLISH_SQL[0])}")
-        write_comments(con)  # COMMENT ON every table, view and column, from the schemas (catalog only, no row)
+        if not read_only:
+            con.execute(f"create or replace view splits.tracks as {sql_text(PUBLISH_SQL[0])}")
+            write_comments(con)  # COMMENT ON every table, view and column, from the schemas (catalog only, no row)
     warehouse.publish_splits(staged, version)
     written = sum(f.rows for f in samples.values())
     return [StageReport("publish splits", f"splits/{version}", written, written, {}, notes, timer.seconds)]

@@ -1,14 +1,24 @@
-"""The raw folder: which of its entries are raw data, and the error of a file that cannot be ingested.
+"""The raw folder: which of its entries are raw data, which layout each file is in, and the error of a file
+that cannot be ingested.
 
 Standard library only, so that `ngsim etl` checks the folder before it launches a Prefect server or imports the
-pipeline (:mod:`pipelines.cli`): a missing, empty or unreadable raw folder is told at once. The folder is listed
-once per run, and that listing is what the step keys hash and what the ingest plans (:mod:`pipelines.etl`).
+pipeline (:mod:`pipelines.cli`): a missing, empty or unreadable raw folder, and a file in none of the known
+layouts (:data:`schemas.headers.LAYOUTS`, told from its first bytes by :func:`detect_layout`), are told at once.
+The folder is listed once per run, and that listing is what the step keys hash and what the ingest plans
+(:mod:`pipelines.etl`); the ingest checks the layouts again (:func:`raw_layouts`) when a deployment run starts
+without the CLI.
 """
 
 from __future__ import annotations
 
 import stat
+from dataclasses import dataclass
 from pathlib import Path
+
+from schemas.headers import DATAGOV_HEADER, FHWA_HEADER, LAYOUTS
+
+HEAD_BYTES = 64 * 1024
+"""How much of a raw file its layout is told from (:func:`detect_layout` needs a few kB)."""
 
 
 class IngestError(ValueError):
@@ -53,3 +63,94 @@ def require_readable_file(path: Path) -> None:
         raise IngestError(f"{path}: cannot be read ({exc.strerror or exc}); {remedy}") from None
     kind = "a folder" if stat.S_ISDIR(mode) else "not a regular file"
     raise IngestError(f"{path} is {kind}; {remedy}: move it out of the raw folder")
+
+
+def raw_layouts(files: list[Path]) -> dict[Path, Layout]:
+    """The layout of each raw file from its first :data:`HEAD_BYTES`; IngestError naming the first file that is
+    empty or in none of the known layouts (a folder of other files fails here, before anything starts)."""
+    layouts = {}
+    for path in files:
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(HEAD_BYTES)
+        except OSError as exc:
+            raise IngestError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+        if not head.strip():
+            raise IngestError(f"{path.name}: the file is empty ({path.stat().st_size} bytes); expected NGSIM "
+                              "trajectory rows")
+        layouts[path] = detect_layout(path.name, head)
+    return layouts
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A recognised layout: its name, its columns in file order (contract names; 'location' for the combined
+    CSV's Location) with their spelling in the file, and whether line 1 is a header."""
+
+    name: str
+    columns: tuple[str, ...]
+    spelled: tuple[str, ...]
+    has_header: bool
+
+
+def expected_layouts() -> str:
+    return "; ".join(f"{k} ({v})" for k, v in LAYOUTS.items())
+
+
+def _contract_name(header_name: str) -> str:
+    return header_name.strip().strip('"').strip().lower()
+
+
+_FHWA_NAMES = [_contract_name(c) for c in FHWA_HEADER]
+_DATAGOV_NAMES = [_contract_name(c) for c in DATAGOV_HEADER]
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def detect_layout(name: str, head: bytes) -> Layout:
+    """The layout of a file from its first bytes (a few kB suffice); IngestError for an empty file, a header
+    that is not UTF-8, or a layout that is none of the three."""
+    if head.startswith(b"\xef\xbb\xbf"):
+        head = head[3:]
+    first_lines = head.split(b"\n")
+    if len(first_lines) > 1:
+        first_lines = first_lines[:-1]  # the last piece may be cut mid-line or mid-character
+    lines: list[tuple[int, str]] = []
+    for number, raw in enumerate(first_lines[:50], start=1):
+        try:
+            text = raw.decode("utf-8").strip()
+        except UnicodeDecodeError as e:
+            if not lines:
+                raise IngestError(
+                    f"{name}: line {number}, byte {e.start + 1}: bytes that are not valid UTF-8 "
+                    f"(expected UTF-8 text in one of the layouts: {expected_layouts()})"
+                ) from None
+            continue
+        if text:
+            lines.append((number, text))
+    if not lines:
+        raise IngestError(f"{name}: the file is empty (no data lines); expected one of: {expected_layouts()}")
+    number, first = lines[0]
+    if "," in first and any(c.isalpha() for c in first.replace("e", "").replace("E", "")):
+        spelled = [c.strip().strip('"').strip() for c in first.split(",")]
+        names = [c.lower() for c in spelled]
+        for layout_name, wanted in (("fhwa-csv", _FHWA_NAMES), ("datagov-csv", _DATAGOV_NAMES)):
+            if len(names) == len(wanted) and set(names) == set(wanted):
+                return Layout(layout_name, tuple(names), tuple(spelled), has_header=True)
+        raise IngestError(
+            f"{name}: unknown layout: line {number} is a header of {len(names)} columns "
+            f"({', '.join(spelled[:30])}) that matches no known layout; expected one of: {expected_layouts()}"
+        )
+    counts = [len(t.split()) for _, t in lines if "," not in t and all(_is_number(x) for x in t.split())]
+    if counts and max(set(counts), key=counts.count) == len(FHWA_HEADER):
+        return Layout("fhwa-txt", tuple(_FHWA_NAMES), tuple(FHWA_HEADER), has_header=False)
+    raise IngestError(
+        f"{name}: unknown layout: line {number} starts {first[:80]!r} ({len(first.split())} whitespace-separated "
+        f"fields, {first.count(',') + 1} comma-separated); expected one of: {expected_layouts()}"
+    )

@@ -2,9 +2,10 @@
 
 A step depends on its own module, on every project module that module imports (transitively, read from the
 source with :mod:`ast`, so nothing is imported), on the SQL files it declares, and on every SQL file a module of
-that closure loads by a literal name (``sql_text("<schema>/<name>")``, :func:`loaded_sql`). Parent packages are not
-followed unless a module imports a name from them: ``from pipelines.stages.common import x`` depends on
-``pipelines/stages/common.py``, not on ``pipelines/stages/__init__.py`` (which imports every stage).
+that closure loads by a name written in its source (``sql_text("<schema>/<name>")``; :func:`loaded_sql` refuses
+a call whose name it cannot read). Parent packages are not followed unless a module imports a name from them:
+``from pipelines.stages.common import x`` depends on ``pipelines/stages/common.py``, not on
+``pipelines/stages/__init__.py`` (which imports every stage).
 
 Editing any of these files changes the step's key (see :mod:`pipelines.etl`), and so the key of every later
 step and the ``data_version`` of the published splits.
@@ -63,17 +64,95 @@ def _imported_modules(source: Path, module: str, root: Path) -> set[str]:
     return {m for m in found if module_file(m, root) is not None}
 
 
-def loaded_sql(source: Path) -> set[str]:
-    """The names of the SQL files ``source`` loads by a literal name: the first argument of every
-    ``sql_text("<schema>/<name>")`` call (a name built at run time is declared by its step instead)."""
-    names = set()
-    for node in ast.walk(ast.parse(source.read_text(), filename=str(source))):
-        if not (isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant)):
+class SqlNameError(ValueError):
+    """A call of the SQL loader whose file name cannot be read from the source, so no step would be versioned
+    by that file; the message names the source file and line."""
+
+
+def _declared_names(tree: ast.Module) -> dict[str, tuple[str, ...]]:
+    """Module-level names bound to a tuple of string literals (``SQL = ("staging/trajectories",)``)."""
+    declared = {}
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and len(node.targets) == 1:
+            target, value = node.targets[0], node.value
+        elif isinstance(node, ast.AnnAssign):
+            target, value = node.target, node.value
+        else:
             continue
-        func = node.func
-        called = func.id if isinstance(func, ast.Name) else func.attr if isinstance(func, ast.Attribute) else None
-        if called == SQL_LOADER and isinstance(node.args[0].value, str):
-            names.add(node.args[0].value)
+        if (isinstance(target, ast.Name) and isinstance(value, ast.Tuple)
+                and all(isinstance(e, ast.Constant) and isinstance(e.value, str) for e in value.elts)):
+            declared[target.id] = tuple(e.value for e in value.elts)
+    return declared
+
+
+def _loop_values(name: str, loops: list[ast.For], declared: dict[str, tuple[str, ...]]) -> tuple[str, ...] | None:
+    """The values the loop variable ``name`` takes in the innermost of ``loops`` (the ``for`` statements around
+    a call) that binds it: ``for name in DECLARED`` or ``for a, name in zip(A, DECLARED)``; None otherwise."""
+    for loop in reversed(loops):
+        target, source = loop.target, loop.iter
+        if isinstance(target, ast.Name) and target.id == name:
+            return declared.get(source.id) if isinstance(source, ast.Name) else None
+        if isinstance(target, ast.Tuple) and any(isinstance(e, ast.Name) and e.id == name for e in target.elts):
+            at = next(i for i, e in enumerate(target.elts) if isinstance(e, ast.Name) and e.id == name)
+            if (isinstance(source, ast.Call) and isinstance(source.func, ast.Name) and source.func.id == "zip"
+                    and len(source.args) == len(target.elts) and isinstance(source.args[at], ast.Name)):
+                return declared.get(source.args[at].id)
+            return None
+    return None
+
+
+def _called_name(func: ast.expr) -> str | None:
+    return func.id if isinstance(func, ast.Name) else func.attr if isinstance(func, ast.Attribute) else None
+
+
+def loaded_sql(source: Path) -> set[str]:
+    """The names of the SQL files ``source`` loads with ``sql_text(<name>)``. The name must be readable from
+    the source: a string literal, ``DECLARED[<index>]`` of a module-level tuple of string literals, or the
+    variable of a ``for`` loop over such a tuple (also as one of ``zip``'s arguments). Anything else (a name
+    built at run time, the loader passed as a value or imported under another name) is a
+    :class:`SqlNameError` naming the file and line: the file it loads would version no step."""
+    tree = ast.parse(source.read_text(), filename=str(source))
+    declared = _declared_names(tree)
+    names: set[str] = set()
+
+    def fail(node: ast.AST, what: str) -> None:
+        raise SqlNameError(
+            f"{source}:{node.lineno}: {what}; {SQL_LOADER}() takes a string literal, DECLARED[i] of a module-level "
+            "tuple of string literals, or a for-loop variable over such a tuple, so that the step keys see the "
+            "SQL file it loads (pipelines.versions)")
+
+    def visit(node: ast.AST, loops: list[ast.For]) -> None:
+        if isinstance(node, ast.ImportFrom):
+            for alias in node.names:
+                if alias.name == SQL_LOADER and alias.asname not in (None, SQL_LOADER):
+                    fail(node, f"{SQL_LOADER} imported as {alias.asname}")
+        if isinstance(node, ast.Call) and _called_name(node.func) == SQL_LOADER:
+            if len(node.args) != 1 or node.keywords:
+                fail(node, f"{SQL_LOADER}() called with {len(node.args)} positional and {len(node.keywords)} "
+                           "keyword argument(s), expected one name")
+            arg = node.args[0]
+            if isinstance(arg, ast.Constant) and isinstance(arg.value, str):
+                names.add(arg.value)
+            elif (isinstance(arg, ast.Subscript) and isinstance(arg.value, ast.Name) and arg.value.id in declared
+                  and isinstance(arg.slice, ast.Constant) and isinstance(arg.slice.value, int)
+                  and -len(declared[arg.value.id]) <= arg.slice.value < len(declared[arg.value.id])):
+                names.add(declared[arg.value.id][arg.slice.value])
+            elif isinstance(arg, ast.Name) and (values := _loop_values(arg.id, loops, declared)) is not None:
+                names.update(values)
+            else:
+                fail(node, f"{SQL_LOADER}({ast.unparse(arg)}): a file name the source does not spell out")
+            for child in ast.iter_child_nodes(node):
+                if child is not node.func:
+                    visit(child, loops)
+            return
+        if (isinstance(node, ast.Name) and node.id == SQL_LOADER and isinstance(node.ctx, ast.Load)) or (
+                isinstance(node, ast.Attribute) and node.attr == SQL_LOADER):
+            fail(node, f"{SQL_LOADER} used as a value, not called")
+        inner = [*loops, node] if isinstance(node, ast.For) else loops
+        for child in ast.iter_child_nodes(node):
+            visit(child, inner)
+
+    visit(tree, [])
     return names
 
 

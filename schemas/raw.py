@@ -15,6 +15,8 @@ from __future__ import annotations
 import pandera.polars as pa
 import polars as pl
 
+from schemas.headers import DATAGOV_HEADER, FHWA_HEADER, LAYOUTS  # noqa: F401 - part of this contract
+
 # Column contract shared by ingestion (writer) and staging (reader): name -> DuckDB type, in table order.
 PROVENANCE_COLUMNS: dict[str, str] = {
     "dataset_id": "TINYINT",  # 1..6, reference order
@@ -52,19 +54,6 @@ SOURCE_COLUMNS: dict[str, str] = {
 }
 RAW_COLUMNS: dict[str, str] = {**PROVENANCE_COLUMNS, **SOURCE_COLUMNS}
 
-# The 18 FHWA columns in file order (SOURCES.md); names in the FHWA .csv header spelling.
-FHWA_HEADER = [
-    "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X", "Global_Y",
-    "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding", "Following",
-    "Space_Headway", "Time_Headway",
-]
-# The 25 columns of the data.transportation.gov combined CSV, in its order and spelling.
-DATAGOV_HEADER = [
-    "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X", "Global_Y",
-    "v_length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "O_Zone", "D_Zone", "Int_ID", "Section_ID",
-    "Direction", "Movement", "Preceding", "Following", "Space_Headway", "Time_Headway", "Location",
-]
-
 # (location, period, download file name) by dataset_id, the reference order.
 DATASETS: dict[int, tuple[str, str, str]] = {
     1: ("us-101", "0750am-0805am", "trajectories-0750am-0805am.txt"),
@@ -77,13 +66,6 @@ DATASETS: dict[int, tuple[str, str, str]] = {
 
 # ---------------------------------------------------------------------------------------------------------------
 # Ingestion's own tables and the Pandera models that guard all three (checked on every ingest).
-
-LAYOUTS: dict[str, str] = {
-    "fhwa-txt": "FHWA .txt: 18 whitespace-separated numeric fields per line, no header",
-    "fhwa-csv": "FHWA .csv: comma-separated, header of the 18 FHWA names (Vehicle_ID ... Time_Headway)",
-    "datagov-csv": "data.transportation.gov combined CSV: header of 25 names (Vehicle_ID ... Time_Headway, Location)",
-}
-"""The raw layouts ingestion reads, by the name used in raw.ingest_log.layout and in error messages."""
 
 FREEWAY_LOCATIONS = ("us-101", "i-80")
 

@@ -194,8 +194,10 @@ class Warehouse:
         """
         self.splits_root.mkdir(parents=True, exist_ok=True)
         target = self.splits_root / version
-        if target.exists():
-            shutil.rmtree(target)
+        replaced = None
+        if target.exists():  # the same version written again (damaged splits): the old folder leaves in one rename
+            replaced = self.build_dir / f"{target.name}.replaced.{uuid.uuid4().hex[:8]}"
+            os.replace(target, replaced)
         os.replace(staged, target)
         tmp = self.splits_root / f".CURRENT.{uuid.uuid4().hex[:8]}"
         tmp.write_text(version + "\n")
@@ -208,6 +210,8 @@ class Warehouse:
         )
         for old in versions[max(0, keep - 1):]:
             shutil.rmtree(old, ignore_errors=True)
+        if replaced is not None:
+            shutil.rmtree(replaced, ignore_errors=True)
         return target
 
 

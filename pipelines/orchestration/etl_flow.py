@@ -34,6 +34,7 @@ from pipelines.etl import (
     StepResult,
     ingest_step,
     publish_step,
+    republish_step,
     run_sequence,
     stage_step,
 )
@@ -109,6 +110,13 @@ def publish_splits(db_path: Path, warehouse_dir: Path, config: EtlConfig, key: s
     return _report_step(publish_step(db_path, warehouse_dir, config, key))
 
 
+@task(name="publish splits", **IO_RETRIES)
+def republish_splits(warehouse_dir: Path, config: EtlConfig, key: str) -> Any:
+    """Only the Parquet splits, written again from the published ngsim.duckdb (read-only) when every step is
+    recorded there with its key but the splits are damaged or not that version."""
+    return _report_step(republish_step(warehouse_dir, config, key))
+
+
 def _edge(state: State) -> State:
     """``state`` for the next task's ``wait_for``, its result replaced by ``True``. Prefect draws an edge from
     every task that returned a value found inside a ``wait_for`` state's result (it links the values one level
@@ -153,6 +161,9 @@ class PrefectRunner(Runner):
 
     def publish(self, db_path: Path, warehouse_dir: Path, config: EtlConfig, key: str) -> StepResult:
         return self._call(publish_splits, db_path, warehouse_dir, config, key)
+
+    def republish(self, warehouse_dir: Path, config: EtlConfig, key: str) -> StepResult:
+        return self._call(republish_splits, warehouse_dir, config, key)
 
 
 def report_markdown(result: EtlResult, title: str = "ngsim-etl stage report") -> str:

@@ -12,7 +12,7 @@ registration, none of the scheduling and clean-up services; a long-lived `ngsim 
 and its SQLite database need not be migrated from nothing: a fresh database takes about as long to migrate as
 the server takes to import (6 CPU-seconds each on the 2-core VM). The first run server with a fresh database
 saves it, migrated and still empty, as a template in the user's cache (:func:`template_db`, one per Prefect
-version); a later fresh warehouse starts from a copy, and Prefect's own migrations then have nothing or little
+version; ``$NGSIM_CACHE_DIR`` names another folder); a later fresh warehouse starts from a copy, and Prefect's own migrations then have nothing or little
 left to do.
 """
 
@@ -99,11 +99,22 @@ def _die_with_parent() -> None:
         pass
 
 
-def template_db() -> Path:
-    """Where the migrated, empty database of this Prefect version is kept: the user's cache folder
+CACHE_ENV = "NGSIM_CACHE_DIR"
+"""Names the folder of ngsim's cached files (the Prefect database template) instead of the user's cache;
+the tests point it at a temporary folder."""
+
+
+def cache_dir() -> Path:
+    """ngsim's cache folder: ``$NGSIM_CACHE_DIR`` when set, else ``ngsim-warehouse`` in the user's cache folder
     (``$XDG_CACHE_HOME``, default ``~/.cache``)."""
-    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache").expanduser()
-    return cache / "ngsim-warehouse" / f"prefect-{package_version('prefect')}.db"
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV]).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache").expanduser() / "ngsim-warehouse"
+
+
+def template_db() -> Path:
+    """Where the migrated, empty database of this Prefect version is kept, in :func:`cache_dir`."""
+    return cache_dir() / f"prefect-{package_version('prefect')}.db"
 
 
 def _copy_db(source: Path, target: Path) -> None:

@@ -10,7 +10,8 @@ import polars as pl
 from ingest.helpers import PEACHTREE, ingest, oracle_csv_rows, sample_rows, table, write_datagov
 from pipelines.config import EtlConfig
 from pipelines.ingest import _parse_by_line, parse_file
-from pipelines.layouts import detect_layout, read_clean
+from pipelines.layouts import read_clean
+from pipelines.rawfolder import detect_layout
 
 
 def _typed(path) -> tuple[pl.DataFrame, pl.DataFrame]:

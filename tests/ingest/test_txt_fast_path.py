@@ -10,7 +10,8 @@ import polars as pl
 import pytest
 
 from pipelines import layouts
-from pipelines.layouts import _single_spaced, detect_layout, parse_lines, read_clean, read_lines
+from pipelines.layouts import _single_spaced, parse_lines, read_clean, read_lines
+from pipelines.rawfolder import detect_layout
 
 FIELDS = [
     ("1", "15", "865", "1113433136400", "5.225", "1.002", "6042834.423", "2133069.645", "14.8", "6.7", "2",

@@ -45,6 +45,27 @@ def test_a_missing_or_empty_raw_folder_is_named_and_no_server_is_started(tmp_pat
         assert not (tmp_path / "wh" / ".prefect").exists(), "a Prefect server was launched"
 
 
+def test_a_raw_folder_of_other_files_is_named_and_no_server_is_started(tmp_path):
+    """The files' layouts are told from their first bytes with the standard library, before anything starts:
+    the error is the one the ingest gives (file, line, what was expected)."""
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    (raw / "README.txt").write_text("These are my notes about the data.\n")
+    (raw / "sales.csv").write_text("region,month,total\nwest,1,100\n")
+    res = _run(["etl", "--raw", str(raw), "--warehouse", str(tmp_path / "wh")], ops_env(None, tmp_path / "home"))
+    assert res.returncode == 1
+    err = res.stderr.replace("\n", "")
+    assert "README.txt: unknown layout: line 1 starts 'These are my notes about the data.'" in err, err
+    assert "expected one of: fhwa-txt (FHWA .txt" in err
+    assert res.stderr.count("error:") == 1 and "Traceback" not in res.stderr
+    assert "Prefect server" not in res.stderr
+    assert not (tmp_path / "wh" / ".prefect").exists(), "a Prefect server was launched"
+    (raw / "README.txt").unlink()
+    res = _run(["etl", "--raw", str(raw), "--warehouse", str(tmp_path / "wh")], ops_env(None, tmp_path / "home"))
+    assert res.returncode == 1 and "sales.csv: unknown layout: line 1 is a header of 3 columns" in res.stderr
+    assert not (tmp_path / "wh" / ".prefect").exists(), "a Prefect server was launched"
+
+
 @pytest.mark.slow
 def test_a_second_concurrent_etl_run_is_refused(clean_warehouse, raw_dir, prefect_server, tmp_path):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")

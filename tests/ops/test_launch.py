@@ -101,7 +101,7 @@ def _environ(pid: int) -> dict[str, str]:
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv(launch.CACHE_ENV, str(tmp_path / "cache" / "ngsim-warehouse"))
     for name in launch.DB_URL_SETTINGS:
         monkeypatch.delenv(name, raising=False)
     return tmp_path / "cache"

@@ -1,16 +1,20 @@
-"""The raw folder is listed once per run: by `ngsim etl` before it starts anything (the flow then gets the names),
-or by the run itself; the step keys and the ingest plan use that one listing."""
+"""The raw folder is listed once per run: by `ngsim etl` or `ngsim demo` before it starts anything (the flow then
+gets the names), or by the run itself; the step keys and the ingest plan use that one listing."""
 
 from __future__ import annotations
 
 import os
 import shutil
+import subprocess
+import sys
 
 import pytest
 
 from pipelines import etl
 from pipelines.config import EtlConfig
+from pipelines.ingest import file_sha256
 from pipelines.rawfolder import IngestError
+from tests.ops.helpers import REPO, ops_env
 
 
 @pytest.fixture
@@ -56,3 +60,28 @@ def test_a_listed_name_that_is_not_a_regular_file_is_refused_before_anything_rea
         etl.listed_files(tmp_path, ["pipe.txt"])
     with pytest.raises(IngestError, match=r"folder.txt is a folder"):
         etl.listed_files(tmp_path, ["folder.txt"])
+
+
+DEMO = """
+import shutil, sys
+from pathlib import Path
+from pipelines import demo, etl
+raw_dir, warehouse = Path(sys.argv[1]), Path(sys.argv[2])
+demo.write_dataset = lambda out, seed, minutes: shutil.copytree(raw_dir, out)  # the session's simulator files
+listings = []
+for module in (demo, etl):
+    real = module.list_raw_files
+    module.list_raw_files = lambda folder, real=real: listings.append(folder) or real(folder)
+demo.demo_command(warehouse, minutes=0.25)
+print("listings:", len(listings))
+"""
+
+
+@pytest.mark.slow
+def test_ngsim_demo_lists_the_raw_folder_once_and_shows_the_hashes_of_the_run(raw_dir, prefect_server, tmp_path):
+    res = subprocess.run([sys.executable, "-c", DEMO, str(raw_dir), str(tmp_path / "wh")], cwd=REPO,
+                         env=ops_env(prefect_server, tmp_path / "home"), capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "listings: 1" in res.stdout
+    for f in sorted(raw_dir.iterdir()):
+        assert f.name in res.stdout and file_sha256(f)[:12] in res.stdout, f.name

@@ -3,6 +3,7 @@ warehouse (so a deleted warehouse or split folder is rebuilt, never wrongly skip
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -10,8 +11,9 @@ import pytest
 
 from pipelines.config import EtlConfig
 from pipelines.etl import INGEST, PUBLISH, EtlBusy, run_sequence, step_code, step_keys
+from pipelines.integrity import VERIFY_STAGE, verify_warehouse
 from pipelines.stages import STAGES
-from pipelines.versions import loaded_sql
+from pipelines.versions import SqlNameError, loaded_sql
 from schemas.warehouse import Warehouse
 from tests.ops.helpers import REPO, split_contents, table_contents
 
@@ -38,12 +40,62 @@ def test_a_deleted_database_is_rebuilt_not_skipped(clean_warehouse, raw_dir, tmp
     assert table_contents(wh / "ngsim.duckdb") == table_contents(clean_warehouse / "ngsim.duckdb")
 
 
-def test_a_deleted_split_folder_is_published_again(clean_warehouse, raw_dir, tmp_path, code_root):
+def _flip_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+SPLIT_DAMAGE = {
+    "split folders deleted": lambda wh: shutil.rmtree(wh / "splits"),
+    "a Parquet file changed": lambda wh: _flip_byte(Warehouse(wh).current_splits() / "train" / "tracks.parquet"),
+    "a Parquet file removed": lambda wh: (Warehouse(wh).current_splits() / "val" / "samples.parquet").unlink(),
+    "the manifest removed": lambda wh: (Warehouse(wh).current_splits() / "manifest.json").unlink(),
+}
+
+
+@pytest.mark.parametrize("damage", list(SPLIT_DAMAGE))
+def test_damaged_splits_are_written_again_without_copying_or_renaming_the_database(
+        clean_warehouse, raw_dir, tmp_path, code_root, damage):
     wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
-    shutil.rmtree(wh / "splits")
+    db = wh / "ngsim.duckdb"
+    before, content = db.stat(), db.read_bytes()
+    SPLIT_DAMAGE[damage](wh)
+    result = run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)
+    assert [s.name for s in result.steps] == [VERIFY_STAGE, *ALL_STEPS]
+    assert result.skipped == ALL_STEPS[:-1]  # only the splits are written again
+    after = db.stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns) and db.read_bytes() == content
+    assert verify_warehouse(wh).ok
+    assert split_contents(wh) == split_contents(clean_warehouse)
+    manifest, clean = Warehouse(wh).splits_manifest(), Warehouse(clean_warehouse).splits_manifest()
+    assert manifest["data_version"] == clean["data_version"]
+    assert manifest["checksums"] == clean["checksums"]
+    assert sorted(p.name for p in (wh / "splits").iterdir()) == sorted(
+        p.name for p in (clean_warehouse / "splits").iterdir())
+    assert [p.name for p in (wh / ".build").iterdir() if not p.name.endswith(".lock")] == []
+    again = run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)
+    assert again.skipped == ALL_STEPS
+
+
+def test_splits_of_another_version_are_replaced_by_the_databases_own(clean_warehouse, raw_dir, tmp_path, code_root):
+    """CURRENT names a kept, sound split version other than the one ngsim.duckdb records (a publish stopped
+    between its two renames, then the raw files put back): the run publishes the database's version again,
+    from the database, instead of reporting the other version's splits as unchanged."""
+    wh = shutil.copytree(clean_warehouse, tmp_path / "wh")
+    own = Warehouse(wh).current_splits()
+    other = own.with_name("0" * 16)
+    shutil.copytree(own, other)
+    manifest = json.loads((other / "manifest.json").read_text())
+    manifest["data_version"] = other.name
+    (other / "manifest.json").write_text(json.dumps(manifest))
+    (wh / "splits" / "CURRENT").write_text(other.name + "\n")
+    before = (wh / "ngsim.duckdb").stat()
     result = run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)
     assert result.skipped == ALL_STEPS[:-1]
-    assert split_contents(wh) == split_contents(clean_warehouse)
+    assert Warehouse(wh).current_splits() == own and verify_warehouse(wh).ok
+    after = (wh / "ngsim.duckdb").stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
 
 
 def _edit(path: Path) -> None:
@@ -125,3 +177,36 @@ def test_a_second_writer_is_told_another_etl_run_is_in_progress(clean_warehouse,
     with Warehouse(wh).lock("ngsim.duckdb", wait=False):
         with pytest.raises(EtlBusy, match="another ETL run is in progress"):
             run_sequence(raw_dir, wh, EtlConfig(), code_root=code_root)
+
+
+PLANTED = {
+    "a name built at run time": ('def planted(table):\n    return sql_text(f"raw/{table}")\n', 2),
+    "a parameter": ("def planted(name):\n    return sql_text(name)\n", 2),
+    "the loader passed as a value": ('NAMES = ("raw/rejects",)\n\n\ndef planted():\n    return [*map(sql_text, NAMES)]\n', 5),
+    "the loader under another name": ("from pipelines.versions import sql_text as load\n", 1),
+    "an index past the tuple": ('PLANTED = ("raw/rejects",)\n\n\ndef planted():\n    return sql_text(PLANTED[1])\n', 5),
+}
+
+
+@pytest.mark.parametrize("planted", list(PLANTED))
+def test_a_sql_text_call_whose_file_the_source_does_not_name_stops_the_key_derivation(tmp_path, planted):
+    root = tmp_path / "code"
+    for folder in ("pipelines", "schemas", "sql"):
+        shutil.copytree(REPO / folder, root / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    module = root / "pipelines" / "stages" / "s4_splits_vehicles.py"
+    source, line = PLANTED[planted]
+    lines = len(module.read_text().splitlines())
+    module.write_text(module.read_text() + "\n" + source)
+    with pytest.raises(SqlNameError, match=rf"s4_splits_vehicles.py:{lines + 1 + line}: "):
+        step_keys([["trajectories-0750am-0805am.txt", "0" * 64]], EtlConfig(), root)
+
+
+def test_the_names_sql_text_takes_are_read_from_the_source_and_every_module_spells_them_out(tmp_path):
+    module = tmp_path / "m.py"
+    module.write_text('SQL = ("a/one", "a/two")\nMORE: tuple[str, ...] = ("b/three",)\nTABLES = {"x": 1, "y": 2}\n\n\n'
+                      'def f():\n    sql_text("c/four")\n    sql_text(SQL[1])\n'
+                      '    for name in MORE:\n        sql_text(name)\n'
+                      '    for table, sql in zip(TABLES, SQL):\n        versions.sql_text(sql)\n')
+    assert loaded_sql(module) == {"c/four", "a/two", "b/three", "a/one"}
+    for path in sorted((REPO / "pipelines").rglob("*.py")) + sorted((REPO / "schemas").rglob("*.py")):
+        loaded_sql(path)  # SqlNameError, naming the file and line, for a call whose file name cannot be read
