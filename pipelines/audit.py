@@ -24,7 +24,7 @@ from pathlib import Path
 
 from pipelines.layouts import IngestError
 from pipelines.report import StageReport
-from pipelines.stages.common import connect, sql_text
+from pipelines.stages.common import connect, count, sql_text
 
 REUSE_GAP_FRAMES = 100
 """A vehicle absent for more than this many frames (10 s) and back under the same id is another vehicle."""
@@ -82,7 +82,7 @@ def audit_database(db_path: Path, examples: int = EXAMPLES) -> AuditResult:
     one query (sql/queries/audit_findings.sql) that sorts the rows twice, once per window order."""
     t0 = time.perf_counter()
     with connect(db_path, read_only=True) as con:
-        rows = con.sql("select count(*) from raw.trajectories").fetchall()[0][0]
+        rows = count(con, "raw.trajectories")
         found = {kind: (count, first) for kind, count, first in con.execute(
             sql_text("queries/audit_findings"), {"reuse_gap": REUSE_GAP_FRAMES, "examples": int(examples)}).fetchall()}
     findings = [Finding(name, int(found.get(kind, (0, []))[0]), list(found.get(kind, (0, []))[1]))

@@ -30,14 +30,15 @@ def count(con: duckdb.DuckDBPyConnection, table: str) -> int:
     return con.execute(f"select count(*) from {table}").fetchall()[0][0]
 
 
-def table_exists(con: duckdb.DuckDBPyConnection, table: str) -> bool:
+def table_type(con: duckdb.DuckDBPyConnection, table: str) -> str | None:
+    """'BASE TABLE' or 'VIEW' for ``table`` (``schema.name``), None when there is none."""
     schema, name = table.split(".")
-    return bool(
-        con.execute(
-            "select count(*) from information_schema.tables where table_schema = ? and table_name = ?",
-            [schema, name],
-        ).fetchall()[0][0]
-    )
+    rows = con.execute(sql_text("queries/table_type"), {"schema": schema, "name": name}).fetchall()
+    return rows[0][0] if rows else None
+
+
+def table_exists(con: duckdb.DuckDBPyConnection, table: str) -> bool:
+    return table_type(con, table) is not None
 
 
 def require_table(con: duckdb.DuckDBPyConnection, table: str, stage: str) -> None:
@@ -125,12 +126,9 @@ def build_validated_table(con: duckdb.DuckDBPyConnection, table: str, select_sql
 
 def replace_view(con: duckdb.DuckDBPyConnection, view: str, select_sql: str) -> None:
     """``create or replace view``; a table of the same name (left by an older warehouse layout) is dropped."""
-    schema, name = view.split(".")
+    schema = view.split(".")[0]
     con.execute(f"create schema if not exists {schema}")
-    kind = con.execute(
-        "select table_type from information_schema.tables where table_schema = ? and table_name = ?", [schema, name]
-    ).fetchall()
-    if kind and kind[0][0] != "VIEW":
+    if table_type(con, view) not in (None, "VIEW"):
         con.execute(f"drop table {view}")
     con.execute(f"create or replace view {view} as {select_sql}")
 

@@ -59,10 +59,7 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
 
 def _check_one_file_per_dataset(con) -> None:
     """File order is (dataset, line) only while each dataset comes from one file; say so if not."""
-    bad = con.execute(
-        "select dataset_id, string_agg(distinct source_file, ', ') from raw.trajectories "
-        "group by dataset_id having count(distinct source_file) > 1"
-    ).fetchall()
+    bad = con.execute(sql_text("queries/staging_datasets_of_several_files")).fetchall()
     if bad:
         ds, files = bad[0]
         raise StageError(

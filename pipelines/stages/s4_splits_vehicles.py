@@ -24,6 +24,6 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
         frame = build_validated_table(con, TABLE, sql_text(SQL[0]), VehicleSplit,
                                       {"history_rows": protocol.history_rows})
         rows_in = count(con, "staging.trajectories")
-        by_split = dict(con.execute(f"select split, count(*) from {TABLE} group by split").fetchall())
+        by_split = dict(con.execute(sql_text("queries/report_vehicles_per_split")).fetchall())
     notes = {f"{s} vehicles": int(by_split.get(s, 0)) for s in SPLITS}
     return StageReport("split", TABLE, rows_in, frame.height, {}, notes, timer.seconds)

@@ -3,6 +3,7 @@ user's Prefect configuration still decides: a launched server that is not used i
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import subprocess
 import time
@@ -105,6 +106,17 @@ def cache(tmp_path, monkeypatch):
     for name in launch.DB_URL_SETTINGS:
         monkeypatch.delenv(name, raising=False)
     return tmp_path / "cache"
+
+
+def test_the_template_is_kept_in_ngsim_cache_dir_else_in_the_users_cache(tmp_path, monkeypatch):
+    assert launch.cache_dir() == Path(os.environ[launch.CACHE_ENV])  # the session's folder (tests/conftest.py)
+    assert Path.home() not in launch.template_db().parents
+    monkeypatch.delenv(launch.CACHE_ENV)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert launch.template_db().parent == tmp_path / ".cache" / "ngsim-warehouse"  # the user's default
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert launch.template_db().parent == tmp_path / "xdg" / "ngsim-warehouse"
 
 
 def test_a_run_server_starts_trimmed_from_the_template_and_a_fresh_one_saves_it(tmp_path, cache):
