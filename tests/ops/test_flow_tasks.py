@@ -1,14 +1,20 @@
 """The ngsim-etl flow as the Prefect UI shows it: one named task per step, each waiting for the one before it,
-a log line of rows in and out per step, and a table artifact per step beside the run report."""
+a log line of rows in and out per step, and a table artifact per step beside the run report; damaged splits are
+written again by one task, the database left as it is."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
+import sys
+from pathlib import Path
 
 import httpx
 import pytest
 
+from pipelines.integrity import verify_warehouse
 from pipelines.stages import STAGES
+from schemas.warehouse import Warehouse
 from tests.ops.helpers import ngsim, ops_env
 
 
@@ -45,3 +51,24 @@ def test_the_etl_flow_has_one_task_per_step_in_order(raw_dir, prefect_server, tm
     artifacts = _post(prefect_server, "artifacts/filter", {"artifacts": {"flow_run_id": {"any_": [run["id"]]}}})
     keys = {a["key"] for a in artifacts}
     assert {"ngsim-etl-report", "ngsim-etl-staging", "ngsim-etl-neighbour-grid", "ngsim-etl-publish-splits"} <= keys
+
+
+@pytest.mark.slow
+def test_the_flow_writes_damaged_splits_again_in_one_task_without_rewriting_the_database(
+        clean_warehouse, raw_dir, prefect_server, code_root, tmp_path):
+    wh = Path(shutil.copytree(clean_warehouse, tmp_path / "wh"))
+    (Warehouse(wh).current_splits() / "test" / "samples.parquet").unlink()
+    before = (wh / "ngsim.duckdb").stat()
+    # run from the code snapshot the clean warehouse was keyed with (others may edit the tree meanwhile)
+    res = subprocess.run([sys.executable, "-m", "pipelines.cli", "etl", "--raw", str(raw_dir), "--warehouse", str(wh)],
+                         cwd=code_root, env=ops_env(prefect_server, tmp_path / "home"), capture_output=True, text=True,
+                         timeout=900)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "damaged, published again" in res.stdout and "test/samples.parquet is missing" in res.stdout
+    after = (wh / "ngsim.duckdb").stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+    assert verify_warehouse(wh).ok
+    runs = _post(prefect_server, "flow_runs/filter", {"flows": {"name": {"any_": ["ngsim-etl"]}}, "limit": 50})
+    (run,) = [r for r in runs if r["parameters"].get("warehouse_dir") == str(wh.resolve())]
+    tasks = _post(prefect_server, "task_runs/filter", {"flow_runs": {"id": {"any_": [run["id"]]}}})
+    assert [t["name"] for t in tasks] == ["publish splits"]
