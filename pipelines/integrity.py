@@ -340,13 +340,33 @@ def database_reference(wh: Warehouse, manifest: dict | None) -> tuple[str | None
 
     The database is checked against the manifest of the version it records only when that is a well-formed
     version whose kept manifest has table checksums; a made-up or forgotten version (the ``meta`` schema itself is
-    not checksummed) is checked against the published manifest, so a tampered database is still damage."""
+    not checksummed) is checked against the published manifest, so a tampered database is still damage. When the
+    published manifest cannot be read (a damaged ``splits/CURRENT``, say), the kept manifest of the version the
+    database records is the reference, if there is one: a re-run then trusts the database only once it matches."""
+    if manifest is None:
+        own = recorded_version(wh.db_path)
+        kept = version_manifest(wh, own) if own else None
+        return None, kept if kept is not None and isinstance(kept.get("checksums", {}).get("tables"), dict) else None
     older = interrupted_publish(wh.db_path, manifest)
     if older:
         previous = version_manifest(wh, older)
         if previous is not None and isinstance(previous.get("checksums", {}).get("tables"), dict):
             return older, previous
     return None, manifest
+
+
+def recorded_version(db_path: Path) -> str | None:
+    """The data version the publish step recorded in ``db_path`` (meta.step_keys), when it is one a publish
+    writes; None for none, an unreadable file or a made-up value."""
+    try:
+        with connect(db_path, read_only=True) as con:
+            if not table_exists(con, META_TABLE):
+                return None
+            rows = con.execute(sql_text("queries/step_record"), {"step": PUBLISH}).fetchall()
+    except duckdb.Error:
+        return None  # an unreadable file: database_problems names it
+    version = rows[0][0][:DATA_VERSION_CHARS] if rows and isinstance(rows[0][0], str) else None
+    return version if version is not None and VERSION_PATTERN.fullmatch(version) else None
 
 
 def interrupted_publish(db_path: Path, manifest: dict | None) -> str | None:
@@ -357,17 +377,8 @@ def interrupted_publish(db_path: Path, manifest: dict | None) -> str | None:
     data version it was published with, not the manifest's. The next run builds from it and publishes again."""
     if not isinstance(manifest, dict) or "data_version" not in manifest:
         return None
-    try:
-        with connect(db_path, read_only=True) as con:
-            if not table_exists(con, META_TABLE):
-                return None
-            rows = con.execute(sql_text("queries/step_record"), {"step": PUBLISH}).fetchall()
-    except duckdb.Error:
-        return None  # an unreadable file: database_problems names it
-    version = rows[0][0][:DATA_VERSION_CHARS] if rows and isinstance(rows[0][0], str) else None
-    if version is None or not VERSION_PATTERN.fullmatch(version):
-        return None  # not a version a publish writes: the database is checked against the published manifest
-    return version if version != manifest["data_version"] else None
+    version = recorded_version(db_path)
+    return version if version is not None and version != manifest["data_version"] else None
 
 
 def version_manifest(wh: Warehouse, version: str) -> dict | None:

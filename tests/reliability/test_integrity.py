@@ -187,6 +187,22 @@ def test_a_made_up_publish_key_does_not_pass_a_tampered_database_off_as_an_inter
 
 
 @pytest.mark.slow
+def test_with_the_pointer_damaged_the_database_is_checked_against_its_own_kept_manifest(
+        warehouse_copy, built_warehouse, sim_raw, code_root):
+    """splits/CURRENT unreadable and a table altered: the database is checked against the kept manifest of the
+    version it records, so the damage is found and rebuilt from the raw files, not republished from."""
+    wh = Warehouse(warehouse_copy)
+    (wh.splits_root / "CURRENT").write_bytes(b"1\n")
+    DAMAGE["table altered"][0](warehouse_copy)
+    database, splits = published_damage(wh)
+    assert any("other contents" in p for p in database), database
+    assert splits and "CURRENT" in splits[0]
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    assert result.skipped == []  # rebuilt from the raw files
+    assert verify_warehouse(warehouse_copy).ok and _parquet(warehouse_copy) == _parquet(built_warehouse)
+
+
+@pytest.mark.slow
 def test_a_run_that_would_drop_datasets_stops_unless_allowed(warehouse_copy, sim_raw, tmp_path, code_root):
     before = tree_hashes(warehouse_copy)
     raw = shutil.copytree(sim_raw, tmp_path / "raw")
