@@ -414,10 +414,11 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
 
 def parse_files(files: list[Path], work_dir: Path, config: EtlConfig = EtlConfig(),
                 workers: int | None = None) -> list[ParsedFile]:
-    """:func:`parse_file` of every file, in order, ``workers`` at a time (default: one per core). Threads, not
-    processes: Polars, numpy, hashlib and file reads release the GIL, and threads need no spawn (Polars' pool
-    does not survive a fork) nor a __main__ guard in the caller."""
-    workers = min(len(files), len(os.sched_getaffinity(0))) if workers is None else workers
+    """:func:`parse_file` of every file, in order, ``workers`` at a time (default: one more than the cores, as
+    a parse holds the GIL for parts of its time: six full-scale files in 11.3-11.5 s instead of 11.6-13.1 s on
+    2 cores with nice-19 jobs beside it, 0.2 GB more memory). Threads, not processes: Polars, numpy, hashlib and file reads release the
+    GIL, and threads need no spawn (Polars' pool does not survive a fork) nor a __main__ guard in the caller."""
+    workers = min(len(files), len(os.sched_getaffinity(0)) + 1) if workers is None else workers
     if workers <= 1:
         return [parse_file(p, work_dir, config) for p in files]
     with ThreadPoolExecutor(max_workers=workers) as pool:

@@ -133,10 +133,10 @@ def record_provenance(db_path: Path, raw_dir: Path) -> dict:
     return block
 
 
-def manifest_fields(con: duckdb.DuckDBPyConnection, staged: Path) -> dict:
+def manifest_fields(con: duckdb.DuckDBPyConnection, staged: Path, tables: dict[str, dict] | None = None) -> dict:
     """``checksums``, ``datasets`` and ``provenance`` of a split version being published: ``con`` is the
     build copy of ngsim.duckdb (its tables final), ``staged`` the split folder with every Parquet file
-    written."""
+    written; ``tables``: :func:`table_checksums` of ``con`` when the caller computed them already."""
     have = {f"{s}.{t}" for s, t in con.execute(sql_text("queries/catalog_tables")).fetchall()}
     block = None
     if PROVENANCE_TABLE in have:
@@ -145,7 +145,8 @@ def manifest_fields(con: duckdb.DuckDBPyConnection, staged: Path) -> dict:
     if block is None:  # a sequence that did not record it: the files, with no sidecar to vouch for them
         files = con.execute(sql_text("queries/ingested_files")).fetchall()
         block = provenance(files, None)
-    return {"checksums": {"files": file_checksums(staged), "tables": table_checksums(con)},
+    tables = table_checksums(con) if tables is None else tables
+    return {"checksums": {"files": file_checksums(staged), "tables": tables},
             "datasets": datasets_present(con), "provenance": block}
 
 

@@ -119,7 +119,10 @@ def read_clean(data: bytes, path: Path, layout: Layout) -> pl.DataFrame | None:
 
 
 WHITESPACE_CHUNK_BYTES = 16 << 20
-"""Bytes of whole lines normalised at a time: the masks stay small and the allocator reuses them."""
+"""Bytes of whole lines typed by one CSV read (a task of the two threads)."""
+NORMALISE_BYTES = 256 << 10
+"""Bytes of whole lines normalised at a time: the dozen masks of a piece stay in the core's cache, a third less
+cpu than masks of a whole chunk (0.78 instead of 1.19 cpu-s for a 319 MB file)."""
 _IS_BLANK = np.zeros(256, dtype=bool)
 _IS_BLANK[list(b" \t\r\v\f")] = True
 
@@ -144,19 +147,30 @@ def _single_spaced(chunk: np.ndarray) -> np.ndarray | None:
     return out
 
 
+def _line_bounds(data: bytes, start: int, end: int, size: int) -> list[int]:
+    """Offsets cutting ``data[start:end]`` (whole lines) into pieces of whole lines of about ``size`` bytes."""
+    bounds = [start]
+    while bounds[-1] < end:
+        cut = data.find(b"\n", bounds[-1] + size, end)
+        bounds.append(end if cut < 0 else cut + 1)
+    return bounds
+
+
 def _read_blank_separated(data: bytes, layout: Layout) -> pl.DataFrame | None:
     """The FHWA .txt typed by Polars' CSV reader once its blank runs are single spaces; None when some line is
     blank or does not parse as the 18 typed fields (the caller then types it line by line for the rejects).
     Chunks of whole lines are normalised on two threads (numpy releases the GIL)."""
     schema = {c: POLARS_TYPES[_target_type(c)] for c in layout.columns}
-    bounds = [0]
-    while bounds[-1] < len(data):
-        end = data.find(b"\n", bounds[-1] + WHITESPACE_CHUNK_BYTES)
-        bounds.append(len(data) if end < 0 else end + 1)
+    bounds = _line_bounds(data, 0, len(data), WHITESPACE_CHUNK_BYTES)
 
     def typed(start: int, end: int) -> pl.DataFrame | None:
-        text = _single_spaced(np.frombuffer(data, dtype=np.uint8, count=end - start, offset=start))
-        if text is None or not text.size:
+        pieces = _line_bounds(data, start, end, NORMALISE_BYTES)
+        spaced = [_single_spaced(np.frombuffer(data, dtype=np.uint8, count=b - a, offset=a))
+                  for a, b in zip(pieces[:-1], pieces[1:])]
+        if not spaced or any(piece is None for piece in spaced):
+            return None
+        text = np.concatenate(spaced)
+        if not text.size:
             return None
         return pl.read_csv(text.tobytes(), has_header=False, separator=" ", quote_char=None, schema=schema,
                            truncate_ragged_lines=False)

@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 
 from pipelines.comments import write_comments
 from pipelines.config import EtlConfig
-from pipelines.integrity import manifest_fields
+from pipelines.integrity import manifest_fields, table_checksums
 from pipelines.report import StageReport
 from pipelines.stages.common import StageError, Timer, connect, read_in_order, require_table, sql_text, validate
 from schemas.splits import (
@@ -184,6 +184,9 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
         staged.mkdir(parents=True)
         files: list[_SplitFile] = []
         writer = ThreadPoolExecutor(max_workers=1)
+        # the tables are final: their content hashes for the manifest are computed while the splits are written
+        hasher = ThreadPoolExecutor(max_workers=1)
+        table_hashes = hasher.submit(_table_checksums, con)
         try:
             for split in SPLITS:
                 (staged / split).mkdir()
@@ -239,7 +242,7 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
                 notes.update({f"{split} samples": samples[split].rows, f"{split} track rows": tracks[split].rows,
                               f"{split} vehicles": vehicles.height})
             _check_disjoint(vehicle_keys)
-            manifest.update(manifest_fields(con, staged))  # checksums, datasets present, provenance
+            manifest.update(manifest_fields(con, staged, table_hashes.result()))  # checksums, datasets, provenance
             (staged / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         except BaseException:
             for f in files:
@@ -251,12 +254,22 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
             raise
         finally:
             writer.shutdown(wait=True)
+            hasher.shutdown(wait=True)
         if not read_only:
             con.execute(f"create or replace view splits.tracks as {sql_text(PUBLISH_SQL[0])}")
             write_comments(con)  # COMMENT ON every table, view and column, from the schemas (catalog only, no row)
     warehouse.publish_splits(staged, version)
     written = sum(f.rows for f in samples.values())
     return [StageReport("publish splits", f"splits/{version}", written, written, {}, notes, timer.seconds)]
+
+
+def _table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, dict]:
+    """:func:`pipelines.integrity.table_checksums` on a cursor of its own (it runs on a thread beside the readers)."""
+    cursor = con.cursor()
+    try:
+        return table_checksums(cursor)
+    finally:
+        cursor.close()
 
 
 def _vehicle_offsets_chain(parts: list[pl.DataFrame]) -> pl.DataFrame:

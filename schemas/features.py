@@ -72,8 +72,9 @@ def _dataset_ids_present(frame: pl.DataFrame) -> bool:
     size = (int(fr.max()) - f0 + 1) * width
     if size <= 500_000_000:
         present = np.zeros(size, dtype=bool)
+        present[slot] = True  # id 0, an empty cell, is present in every frame that has a row: no mask needed
         present[slot + vid] = True
-        return all(bool(present[slot[nz] + g[nz]].all()) for g in grid if (nz := np.flatnonzero(g)).size)
+        return all(bool(present[slot + g].all()) for g in grid)  # half the cost of probing the non-zero cells
     keys = np.unique(slot + vid)
     for g in grid:
         nz = np.flatnonzero(g)

@@ -64,7 +64,12 @@ VEHICLE_COLUMNS: dict[str, str] = {
 
 
 
-def _one_split_per_vehicle(lf: pl.LazyFrame) -> pl.LazyFrame:
+def _one_split_per_vehicle(lf: pl.LazyFrame) -> bool | pl.LazyFrame:
+    """True when no (dataset, vehicle) has rows in two splits (one aggregate per vehicle, half the cost of the
+    per-row window), else the per-row result, so that the failure names the rows."""
+    per_vehicle = lf.group_by("dataset_id", "vehicle_id").agg(pl.col("split").n_unique().alias("splits"))
+    if per_vehicle.select((pl.col("splits") <= 1).all()).collect().item():
+        return True
     return lf.select(pl.col("split").n_unique().over("dataset_id", "vehicle_id") == 1)
 
 

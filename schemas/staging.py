@@ -9,6 +9,7 @@ as the reference keeps them; exact duplicates are collapsed and counted in ``cop
 
 from __future__ import annotations
 
+import numpy as np
 import pandera.polars as pa
 import polars as pl
 
@@ -26,10 +27,32 @@ def _row_key() -> pl.Expr:
     return pl.col("dataset_id").cast(pl.Int64) * (1 << 32) + pl.col("line_number").cast(pl.Int64)
 
 
+KEY_MAP_MAX = 1 << 28
+"""Largest (dataset, line) key range checked with a presence map (one byte per key); wider ranges count distinct
+keys instead."""
+
+
 def check_row_key_unique(lf: pl.LazyFrame) -> bool | pl.LazyFrame:
-    """The (dataset_id, line_number) uniqueness check of a table: True when every key occurs once (a count of
-    distinct keys, cheap at 11 M rows), else the per-row result, so that the failure names the repeated rows."""
-    if lf.select(_row_key().n_unique() == pl.len()).collect().item():
+    """The (dataset_id, line_number) uniqueness check of a table: True when every key occurs once, else the
+    per-row result, so that the failure names the repeated rows. The keys are marked in a presence map over
+    their range (line numbers are dense): 0.15 s at 10 M rows, where counting distinct keys takes 1.1-1.6 s;
+    a key range wider than :data:`KEY_MAP_MAX`, or a null key, is counted the general way."""
+    keys = lf.select("dataset_id", "line_number").collect()
+    if keys.height == 0:
+        return True
+    if keys.null_count().sum_horizontal().item() == 0:
+        ds = keys["dataset_id"].to_numpy()
+        line = keys["line_number"].to_numpy()
+        first_ds, first_line = int(ds.min()), int(line.min())
+        span = int(line.max()) - first_line + 1
+        size = (int(ds.max()) - first_ds + 1) * span
+        if size <= KEY_MAP_MAX:
+            seen = np.zeros(size, dtype=bool)
+            seen[(ds.astype(np.int64) - first_ds) * span + (line.astype(np.int64) - first_line)] = True
+            if int(np.count_nonzero(seen)) == keys.height:
+                return True
+            return lf.select(row_key_unique_expr())
+    if keys.select(_row_key().n_unique() == pl.len()).item():
         return True
     return lf.select(row_key_unique_expr())
 

@@ -23,13 +23,13 @@ import polars as pl
 
 from pipelines.config import EtlConfig
 from pipelines.report import StageReport
-from pipelines.stages.common import Timer, connect, read_in_order, require_table, validate
+from pipelines.stages.common import Timer, connect, read_in_order, require_table, sql_text, validate
 from schemas.features import NeighbourGrid
 from schemas.features import GRID_COLUMNS
 
 TABLE = "features.neighbour_grid"
 INPUTS = ("staging.trajectories",)
-SQL: tuple[str, ...] = ()
+SQL = ("features/neighbour_grid",)
 CELLS = 13
 CELL_FT = np.float32(15.0)
 REACH_FT = np.float32(90.0)
@@ -138,11 +138,8 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
         slots = [_Slot(largest) for _ in range(min(len(parts), WORKERS + 1))]
         con.execute("begin transaction")
         try:
-            con.execute(f"create schema if not exists {TABLE.split('.')[0]}")
             con.execute(f"drop table if exists {TABLE}")
-            con.register("grid_part", _empty_grid())
-            con.execute(f"create table {TABLE} as select * from grid_part")
-            con.unregister("grid_part")
+            con.execute(sql_text("features/neighbour_grid"))
             with ThreadPoolExecutor(max_workers=WORKERS) as workers:
                 pending = {i: workers.submit(slots[i % len(slots)].compute, parts[i])
                            for i in range(min(WORKERS, len(parts)))}
@@ -150,7 +147,7 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
                     out, cells = pending.pop(i).result()
                     filled += cells
                     con.register("grid_part", out)
-                    con.execute(f"insert into {TABLE} select * from grid_part")
+                    con.execute(f"insert into {TABLE} by name select * from grid_part")
                     con.unregister("grid_part")
                     del out
                     if i + WORKERS < len(parts):  # its slot is that of the dataset appended before this one
@@ -186,8 +183,3 @@ class _Slot:
         )
         validate(NeighbourGrid, out, f"{TABLE} (dataset {int(part['dataset_id'][0])})")
         return out, int(np.count_nonzero(grid))
-
-
-def _empty_grid() -> pl.DataFrame:
-    schema = {"dataset_id": pl.Int8, "vehicle_id": pl.Int32, "frame_id": pl.Int32, "line_number": pl.Int32}
-    return pl.DataFrame(schema={**schema, **dict.fromkeys(GRID_COLUMNS, pl.Int32)})

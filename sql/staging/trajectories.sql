@@ -27,15 +27,39 @@ raw_rows as (
     semi join combined_csv_files using (source_file)
 ),
 
-frame_neighbours as (
-    -- a row whose vehicle has another row at the same frame; only such rows can be exact duplicates, and they
-    -- are rare, so every source column is compared on them alone
+positioned_raw as materialized (
+    -- the one full sort: every raw row's position in its vehicle's (frame, line) order, its vehicle's row count,
+    -- and whether another row of its vehicle has its frame (only such rows can be exact duplicates, and they
+    -- are rare, so every source column is compared on them alone)
     select
         *,
+        row_number() over vehicle_lines - 1 as raw_pos,
+        count(*) over (partition by dataset_id, vehicle_id) as raw_vehicle_rows,
         coalesce(lag(frame_id) over vehicle_lines = frame_id, false)
             or coalesce(lead(frame_id) over vehicle_lines = frame_id, false) as shares_frame
     from raw_rows
     window vehicle_lines as (partition by dataset_id, vehicle_id order by frame_id, line_number)
+),
+
+shared_frame_vehicles as (
+    select distinct dataset_id, vehicle_id from positioned_raw where shares_frame
+),
+
+clean_rows as (
+    -- vehicles with one row per frame: nothing collapses, so the raw positions are the staged ones
+    select
+        dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id,
+        line_number,
+        line_number as last_line_number,
+        1 as copies,
+        raw_pos as row_pos,
+        raw_vehicle_rows as vehicle_rows
+    from positioned_raw
+    anti join shared_frame_vehicles using (dataset_id, vehicle_id)
+),
+
+shared_frame_rows as (
+    select * from positioned_raw semi join shared_frame_vehicles using (dataset_id, vehicle_id)
 ),
 
 single_rows as (
@@ -44,7 +68,7 @@ single_rows as (
         line_number,
         line_number as last_line_number,
         1 as copies
-    from frame_neighbours
+    from shared_frame_rows
     where not shares_frame
 ),
 
@@ -55,7 +79,7 @@ collapsed_rows as (
         max(file_line) as last_line_number,
         count(*) as copies
     from raw.trajectories as r
-    join (select dataset_id, source_line, line_number as file_line from frame_neighbours where shares_frame) as n
+    join (select dataset_id, source_line, line_number as file_line from shared_frame_rows where shares_frame) as n
         on r.dataset_id = n.dataset_id and r.line_number = n.source_line
     -- every source column: only rows equal in all of them are duplicates
     group by
@@ -64,10 +88,20 @@ collapsed_rows as (
         movement, preceding, following, space_headway, time_headway
 ),
 
+repositioned_rows as (
+    -- the vehicles with a repeated frame: positions counted again over their distinct rows
+    select
+        *,
+        row_number() over vehicle_order - 1 as row_pos,
+        count(*) over (partition by dataset_id, vehicle_id) as vehicle_rows
+    from (select * from single_rows union all select * from collapsed_rows)
+    window vehicle_order as (partition by dataset_id, vehicle_id order by frame_id, line_number)
+),
+
 distinct_rows as (
-    select * from single_rows
+    select * from clean_rows
     union all
-    select * from collapsed_rows
+    select * from repositioned_rows
 ),
 
 reference_columns as (
@@ -81,21 +115,14 @@ reference_columns as (
         lane_id::TINYINT as raw_lane_id,
         line_number::INTEGER as line_number,
         last_line_number::INTEGER as last_line_number,
-        copies::INTEGER as copies
+        copies::INTEGER as copies,
+        row_pos::INTEGER as row_pos,
+        vehicle_rows::INTEGER as vehicle_rows
     from distinct_rows
-),
-
-positioned as (
-    select
-        *,
-        (row_number() over vehicle_order - 1)::INTEGER as row_pos,
-        count(*) over (partition by dataset_id, vehicle_id)::INTEGER as vehicle_rows
-    from reference_columns
-    window vehicle_order as (partition by dataset_id, vehicle_id order by frame_id, line_number)
 )
 
 select
     dataset_id, vehicle_id, frame_id, local_x, local_y, lane_id, raw_lane_id,
     line_number, last_line_number, copies, row_pos, vehicle_rows
-from positioned
+from reference_columns
 order by dataset_id, vehicle_id, frame_id, line_number

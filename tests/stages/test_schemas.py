@@ -11,7 +11,7 @@ from pipelines.stages import s2_features_maneuvers, s4_splits_vehicles
 from pipelines.stages.common import StageError, validate
 from schemas.features import ManeuverLabels, NeighbourGrid
 from schemas.splits import SplitSamples, VehicleSplit, vehicles_in_one_split
-from schemas.staging import StagedTrajectory
+from schemas.staging import KEY_MAP_MAX, StagedTrajectory, check_row_key_unique
 from tests.stages.helpers import run_stages
 from tests.stages.scenarios import random_traffic
 
@@ -138,3 +138,38 @@ def test_grid_presence_check_on_sparse_ids_uses_the_sorted_lookup():
     assert grid_ids_present(ok.select(list(base) + GRID_COLUMNS))
     bad = ok.with_columns(grid_30=pl.Series([8, 0], dtype=pl.Int32))
     assert not grid_ids_present(bad.select(list(base) + GRID_COLUMNS))
+
+
+@pytest.mark.parametrize("line_offset", [0, 1 << 29], ids=["presence-map", "wide-key-range"])
+def test_repeated_row_key_rejected_on_both_paths(tables, line_offset):
+    """The (dataset_id, line_number) check marks keys in a presence map when their range is narrow and counts
+    distinct keys when it is wide (a line number past KEY_MAP_MAX); both reject one repeated key, name its
+    rows, and pass the table without it."""
+    labels = tables["features.maneuvers"]
+    far = _set(labels, "line_number", 0, labels["line_number"][0] + line_offset)  # widens the range on one path
+    assert (int(far["line_number"].max()) - int(far["line_number"].min()) >= KEY_MAP_MAX) == bool(line_offset)
+    assert check_row_key_unique(far.lazy()) is True
+    repeated = pl.concat([far, far.slice(3, 1)])
+    per_row = check_row_key_unique(repeated.lazy()).collect().to_series()
+    assert per_row.arg_min() == 3 and (~per_row).sum() == 2
+    with pytest.raises(StageError, match="row_key_unique"):
+        validate(ManeuverLabels, repeated, "features.maneuvers")
+
+
+def test_null_row_key_is_counted_the_general_way(tables):
+    labels = tables["features.maneuvers"].head(5).with_columns(pl.col("line_number").cast(pl.Int32))
+    nulls = _set(_set(labels, "line_number", 1, None), "line_number", 2, None)
+    assert check_row_key_unique(_set(labels, "line_number", 1, None).lazy()) is True
+    assert (~check_row_key_unique(nulls.lazy()).collect().to_series()).sum() == 2
+
+
+def test_vehicle_in_two_splits_rejected(tables):
+    samples = tables["splits.samples"]
+    vehicle = samples.row(0, named=True)
+    same = (pl.col("dataset_id") == vehicle["dataset_id"]) & (pl.col("vehicle_id") == vehicle["vehicle_id"])
+    rows = samples.filter(same)
+    assert rows.height >= 2
+    other = next(s for s in ("train", "val", "test") if s != vehicle["split"])
+    bad = _set(samples, "split", 0, other)
+    with pytest.raises(StageError, match="vehicle_in_one_split"):
+        validate(SplitSamples, bad, "splits.samples")

@@ -3,10 +3,13 @@ two vehicles in one cell wins, and the lane-change and braking labels."""
 
 from __future__ import annotations
 
+import duckdb
 import numpy as np
 
+from pipelines.stages.common import sql_text
 from pipelines.stages.s2_features_maneuvers import label
 from pipelines.stages.s3_features_neighbour_grid import fill_grid
+from schemas.features import GRID_COLUMNS
 
 
 def _grid(lane, y, vehicle, order_key):
@@ -48,3 +51,15 @@ def test_lane_change_and_braking_labels():
     _, longitudinal = label(row_pos, rows, frame, np.full(n, 2, np.int8), slowing)
     assert longitudinal[59] == 2  # next 5 s at 1/5 the speed of the last 3 s: braking (< 0.8)
     assert longitudinal[0] == 1 and longitudinal[n - 1] == 1
+
+
+def test_grid_table_ddl_matches_the_validated_frame():
+    """sql/features/neighbour_grid.sql creates the columns, in order and types, that NeighbourGrid validates and
+    the stage inserts (by name), the grid columns run-length encoded."""
+    con = duckdb.connect()
+    con.execute(sql_text("features/neighbour_grid"))
+    got = con.execute("select column_name, data_type from duckdb_columns() where table_name = 'neighbour_grid' "
+                      "order by column_index").fetchall()
+    con.close()
+    keys = [("dataset_id", "TINYINT"), ("vehicle_id", "INTEGER"), ("frame_id", "INTEGER"), ("line_number", "INTEGER")]
+    assert got == keys + [(c, "INTEGER") for c in GRID_COLUMNS]
