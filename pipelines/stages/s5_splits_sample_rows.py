@@ -30,9 +30,7 @@ def run(db_path: Path, config: EtlConfig) -> StageReport:
                                       {"min_future_frames": protocol.min_future_frames},
                                       then=lambda c: replace_view(c, VIEW, sql_text(SQL[1])))
         rows_in = count(con, "staging.trajectories")
-        per = con.execute(
-            f"select split, dataset_id, count(*) from {TABLE} group by all order by all"
-        ).fetchall()
+        per = con.execute(sql_text("queries/report_samples_per_split")).fetchall()
     notes = {f"{s} samples": sum(n for s2, _, n in per if s2 == s) for s in SPLITS}
     notes.update({f"{s} samples, dataset {d}": int(n) for s, d, n in per})
     return StageReport(
