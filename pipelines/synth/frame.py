@@ -107,9 +107,11 @@ class MeasurementErrors:
     """Std of a per-vehicle constant offset of the detected front edge, ft (queued vehicles overlap now and then)."""
     hold_frames: int = 3
     """v_Vel is the recorded displacement over this many frames, held for as many frames (a staircase)."""
-    glitch_per_s: float = 0.45
-    """Rate of tracking glitches per vehicle and second: the detected box jumps by N(0, glitch_ft) for a few frames."""
-    glitch_ft: float = 0.57
+    glitch_per_s: float = 0.3
+    """Rate of tracking glitches per vehicle and second: the detected box jumps by N(0, glitch_ft) for a few frames
+    (0.3/s and 0.65 ft, from 0.45/s and 0.57 ft in simulator 2.2: the I-80 jerk std in ft/s³, the unit of the facts'
+    figure (pipelines.synth.realism), falls from ~43 to ~39 with the share of |v_Acc| > 3 m/s² still near 9 %)."""
+    glitch_ft: float = 0.65
     acc_frames: int = 1
     """v_Acc is the central difference of the staircase v_Vel over this many frames either side: zero inside a step
     of the staircase and a jump at each step, so that its jerk changes sign far less often than that of a second

@@ -9,6 +9,17 @@ A target is ``Target(name, facts section, facts value, lo, hi)``: the band [lo, 
 here; where the facts give a range or a confidence interval that range is the band, otherwise a stated
 tolerance around the point value (speeds ±10 % as the issue asks, other figures ±25-30 %, a sample of a few
 hundred events).
+
+The unit of the I-80 jerk figures (facts §4.3 [S24]: std 33.4, 22.8 % of values beyond ±15, no unit given; the
+facts file assumed m/s³) is ft/s³, the unit of NGSIM's v_Acc over time. Evidence: :func:`acceleration_stats`
+on all the real NGSIM rows we hold (the 10,000 Peachtree rows of ``shared/data/ngsim/``, split into tracks by
+:func:`split_tracks`) gives a jerk std of 9.85 m/s³ = 32.3 ft/s³ (source 33.4) and 21.6 % of values beyond
+±15 ft/s³ (source 22.8 %); read in m/s³ the same rows give 9.85 against 33.4 and 9.3 % beyond ±15 m/s³ against
+22.8 %. Both figures are reproduced only when read as ft/s³. So the jerk row shows 33.4 ft/s³ = 10.2 m/s³ with
+its band 25-42 ft/s³ converted by the same factor, and the share row counts |jerk| > 15 ft/s³ = 4.57 m/s³
+(``tests/synth/test_realism.py`` runs both rows' code on a slice of those real rows). The third figure, more
+than one sign change in 75 % of 1-s windows, has no unit; the Peachtree rows give 35 % (an arterial, so not a
+check of that figure).
 """
 
 from __future__ import annotations
@@ -54,6 +65,13 @@ def _band(point: float, tol: float) -> tuple[float, float]:
 SPEED = {("us-101", 0): 11.8, ("us-101", 1): 10.3, ("i-80", 0): 8.2, ("i-80", 1): 6.0, ("i-80", 2): 5.2}
 DENSITY = {("us-101", 0): 39.0, ("i-80", 0): 42.0, ("i-80", 1): 52.0, ("i-80", 2): 50.0}
 US101_SEGMENTS = ((10.3, 11.9, 14.6, 17.9), (9.8, 10.8, 13.2, 17.3), (7.7, 8.6, 10.3, 10.3))
+JERK_STD_FT = 33.4
+"""I-80 raw jerk std, ft/s³ (facts §4.3 [S24]; the unit from the real rows, see the module docstring)."""
+JERK_STD_BAND = (25.0 * FT, 42.0 * FT)
+"""Its band, 25-42 ft/s³ (the facts file's band), in m/s³."""
+JERK_THRESHOLD = 15.0 * FT
+"""[S24]'s jerk threshold, 15 ft/s³, in m/s³ (22.8 % of its values lie beyond it)."""
+JERK_SHARE_BAND = (0.17, 0.29)
 TIME_GAP_BINS = ((2, 4, (1.90, 2.55, 3.38)), (4, 6, (1.55, 2.03, 2.67)), (6, 8, (1.35, 1.78, 2.34)),
                  (8, 10, (1.22, 1.62, 2.19)), (10, 14, (1.11, 1.51, 2.10)), (14, 20, (1.08, 1.50, 2.12)))
 
@@ -114,10 +132,22 @@ def vehicle_km(df: pl.DataFrame) -> float:
     return float(per["local_y"].sum())
 
 
+def split_tracks(df: pl.DataFrame) -> pl.DataFrame:
+    """Real NGSIM rows as tracks with contiguous frames, for the statistics here: a Vehicle_ID is reused across
+    periods (shared/data/ngsim/SOURCES.md), so a track is one (vehicle_id, total_frames), exact duplicate rows are
+    dropped and a gap in its frames starts a new track; vehicle_id is renumbered by track. Needs the columns
+    vehicle_id, frame_id, total_frames."""
+    s = df.unique(["vehicle_id", "total_frames", "frame_id"]).sort("vehicle_id", "total_frames", "frame_id")
+    new = ((pl.col("vehicle_id") != pl.col("vehicle_id").shift(1)) | (pl.col("total_frames") != pl.col("total_frames").shift(1))
+           | (pl.col("frame_id") != pl.col("frame_id").shift(1) + 1))
+    return s.with_columns(vehicle_id=new.fill_null(True).cum_sum())
+
+
 def acceleration_stats(df: pl.DataFrame) -> dict[str, float]:
     """From v_Acc as written: share of |a| > 3 m/s² (facts §4.3 [S13]), and of the jerk (difference of v_Acc
-    over one frame, m/s³): std, share |j| > 15, share of 1-s windows (10 frames from a vehicle's first) with more
-    than one jerk sign change (facts §4.3 [S24])."""
+    over one frame, m/s³): std, share |j| > JERK_THRESHOLD (15 ft/s³), share of 1-s windows (10 frames from a
+    vehicle's first) with more than one jerk sign change (facts §4.3 [S24]). Rows of a vehicle must have
+    contiguous frames (:func:`split_tracks` makes real rows so)."""
     s = sorted_tracks(df).select(
         "vehicle_id", a=pl.col("v_acc") * FT,
         k=(pl.col("frame_id") - pl.col("frame_id").min().over("vehicle_id")) // 10)
@@ -127,7 +157,7 @@ def acceleration_stats(df: pl.DataFrame) -> dict[str, float]:
     jj = s.drop_nulls("j")
     win = jj.group_by("vehicle_id", "k").agg(pl.col("flip").sum(), pl.len()).filter(pl.col("len") == 10)
     return dict(acc_over_3=float((s["a"].abs() > 3.0).mean()), jerk_std=float(jj["j"].std()),
-                jerk_over_15=float((jj["j"].abs() > 15.0).mean()), sign_windows=float((win["flip"] > 1).mean()))
+                jerk_over_15ft=float((jj["j"].abs() > JERK_THRESHOLD).mean()), sign_windows=float((win["flip"] > 1).mean()))
 
 
 def net_time_gaps(df: pl.DataFrame) -> pl.DataFrame:
@@ -291,8 +321,10 @@ def period_results(df: pl.DataFrame, site: str, period: int) -> list[Result]:
     if site == "us-101":
         add("share of abs(v_Acc) > 3 m/s²", "§4.3", "8.99 %", 0.065, 0.115, acc["acc_over_3"])
     else:
-        add("jerk std", "§4.3", "33.4 m/s³", 25.0, 42.0, acc["jerk_std"], "m/s³")
-        add("share of abs(jerk) > 15 m/s³", "§4.3", "22.8 %", 0.17, 0.29, acc["jerk_over_15"])
+        add("jerk std", "§4.3", f"{JERK_STD_FT * FT:.1f} m/s³ ({JERK_STD_FT} ft/s³, S24; unit from real rows)",
+            *JERK_STD_BAND, acc["jerk_std"], "m/s³")
+        add(f"share of abs(jerk) > {JERK_THRESHOLD:.2f} m/s³ (15 ft/s³)", "§4.3", "22.8 %", *JERK_SHARE_BAND,
+            acc["jerk_over_15ft"])
         add("1-s windows with > 1 jerk sign change", "§4.3", "75 %", 0.6, 0.9, acc["sign_windows"])
     add("rows overlapping their leader (no facts value)", "§4.4", "'occasional'", 1e-4, 0.05, overlap_share(df))
     return res

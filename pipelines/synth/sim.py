@@ -45,7 +45,7 @@ from scipy.special import erfinv as _erfinv
 from pipelines.synth.model import FT, draw_vehicles, idm, min_jerk
 from pipelines.synth.sites import Period, Site
 
-SIM_VERSION = "2.2"
+SIM_VERSION = "2.3"
 """The traffic model's version, written to the sidecar: bump it whenever the simulated traffic changes
 (2.0: recording window from the first frame, stochastic car following, stop-and-go bottleneck, s1 gaps,
 heterogeneous desired speeds, log-normal lane-change durations; frame.py's measurement-error model.
@@ -56,7 +56,10 @@ keeping off the auxiliary lane, a stronger left bias and acceleration noise, I-8
 speed, short gaps relaxing after the merge, through traffic leaving I-80's lane 6 ahead of the merge; the desired
 time gap stretched in slow traffic and the standstill spacing closed up (model.py), v_Acc from the staircase v_Vel
 and tracking glitches instead of per-frame jitter (frame.py), I-80's HOV lane at shorter gaps, LC threshold 1.4,
-I-80 p2-p3 waves that hold standstill (sites.py))."""
+I-80 p2-p3 waves that hold standstill (sites.py)).
+2.3: US-101 p1's capacity drop at the on-ramp merge (sites.Period.drop, DROP_RAMP_M) with a queue upstream of it,
+exiting vehicles moving onto the US-101 off-ramp from 1,150 ft, US-101 p1 ramp demand 0.14 veh/s, p1/p2 bottlenecks
+retuned (sites.py); tracking glitches 0.3/s of 0.65 ft (frame.py)."""
 DT = 0.1
 """Time step = NGSIM frame, s (10 Hz)."""
 UPSTREAM_M = 100.0
@@ -65,6 +68,8 @@ DOWNSTREAM_M = 200.0
 """Length of the unrecorded stretch downstream of the section, holding the bottleneck."""
 BOTTLENECK_START_M = 40.0
 BOTTLENECK_RAMP_M = 100.0
+DROP_RAMP_M = 15.0
+"""A capacity drop inside the section (sites.Period.drop) is phased in and out over this distance, m."""
 RAMP_SPAWN_BEFORE_M = 60.0
 """On-ramp vehicles are inserted this far upstream of the ramp's visible start."""
 WARMUP_S = 120.0
@@ -249,6 +254,10 @@ class World:
                 2 * np.pi * t_rel / (0.43 * period.wave_period_s) + ph[1])
             self.vcap = np.clip(self.vcap + period.wave_amp * sw, 0.3, period.wave_top)
         self.tfac = np.interp(t_rel, pts[:, 0], pts[:, 2])
+        # A capacity drop inside the section (sites.Period.drop): the time-gap factor over its stretch per step.
+        self.drop_y = tuple(np.array(period.drop_ft) * FT) if period.drop_ft else (-1e9, -1e9)
+        dp = np.array(period.drop if period.drop else ((0.0, 1.0),), dtype=float)
+        self.dfac = np.interp(t_rel, dp[:, 0], dp[:, 1])
         self.done = False
         self.stats = dict(lane_changes=0, mandatory=0, clamps=0, inserted=0, steps=0)
 
@@ -368,6 +377,8 @@ class Simulation:
         self.off_end = arr(lambda g: g.off_end)
         self.main = arr(lambda g: g.main, np.int64)
         self.hov = arr(lambda g: g.site.hov_lane or -1, np.int64)
+        self.drop_y0 = np.array([x.drop_y[0] for x in ws])
+        self.drop_y1 = np.array([x.drop_y[1] for x in ws])
         self.rec_start = np.array([x.rec_start for x in ws], np.int64)
         self.exit_deadline = arr(lambda g: g.exit_deadline)
         self.lane_end = np.stack([x.g.lane_end for x in ws]).ravel()  # [w * MAX_LANES + lane]
@@ -436,6 +447,11 @@ class Simulation:
         v0 = np.minimum(np.minimum(S[F_V0], vmax * S[F_VF]), vcap + (1.0 - bw) * 60.0)
         v0 = np.where(lane == self.off[w], np.minimum(v0, V_OFF_RAMP), v0)
         T = S[F_T] * (1.0 + bw * (tfac - 1.0))
+        # A capacity drop inside the section (US-101 p1's on-ramp merge): a longer time gap over its stretch,
+        # phased in and out over DROP_RAMP_M.
+        dfac = np.array([x.dfac[min(step, x.max_steps)] for x in self.worlds])[w]
+        dw = np.clip(np.minimum(y - self.drop_y0[w], self.drop_y1[w] - y) / DROP_RAMP_M, 0.0, 1.0)
+        T = T * (1.0 + dw * (dfac - 1.0))
         # I-80's lane 1 is an HOV lane: it carries 24.7 % of the entering vehicles (facts §2.2) at shorter gaps.
         T = np.where(lane == self.hov[w], T * HOV_TIME_GAP_FACTOR, T)
         # A vehicle that has just merged from the on-ramp keeps a short gap to its new leader and relaxes to its

@@ -59,6 +59,12 @@ class Period:
     wave_top: float = math.inf
     """The swinging cap never exceeds this, m/s: the waves spend their fast phase at a plateau (facts §2.2: I-80
     downstream 30-s speeds top out near 10 m/s) and reach their slow phase, near standstill, briefly."""
+    drop_ft: tuple[float, float] | None = None
+    """A capacity drop inside the section: the Local_Y stretch (ft) where drivers keep a longer time gap (None: none).
+    US-101 p1's slowest segment is its first, at the on-ramp merge, and traffic speeds up towards the exit
+    (facts §2.2 segment speeds): the merge, not the downstream end, is what holds it back."""
+    drop: tuple[tuple[float, float], ...] = ()
+    """The drop over time: (time from recording start in s, time-gap factor in the stretch); linearly interpolated."""
 
     @property
     def first_global_ms(self) -> int:
@@ -130,11 +136,11 @@ class Site:
 
 
 def _period(site: str, index: int, nominal: datetime, lead_s: float, first_frame: int, demand, ramp, bn, trucks,
-            tgf: float = 1.0, v_max: float = 30.0, wave: tuple[float, ...] = (0.0, 180.0)):
+            tgf: float = 1.0, v_max: float = 30.0, wave: tuple[float, ...] = (0.0, 180.0), drop_ft=None, drop=()):
     dataset_id = [k for k, (loc, _, _) in DATASETS.items() if loc == site][index]
     _, label, file_name = DATASETS[dataset_id]
     return Period(index, dataset_id, label, file_name, nominal, lead_s, first_frame, tuple(demand), ramp, bn, trucks,
-                  tgf, v_max, *wave)
+                  tgf, v_max, *wave, drop_ft=drop_ft, drop=tuple(drop))
 
 
 def _origin(local_xy: tuple[float, float], global_xy: tuple[float, float], heading_deg: float) -> tuple[float, float]:
@@ -151,8 +157,11 @@ def _pdt(y: int, mo: int, d: int, h: int, mi: int) -> datetime:
 # US-101 southbound, 2005-06-15 (facts §1.1, §2). Main lanes: CAD lane lines ~11 ft apart with ~12 ft outer
 # lanes, 57 ft in total; auxiliary lane 12 ft. Ramp vehicles first appear at ~490-540 ft and lane-6 samples
 # span ~619-1,336 ft (replay environment 560-1,426 ft): on-ramp visible 440-640 ft, merging from 560 ft,
-# auxiliary lane 560-1,430 ft, off-ramp diverging from 1,340 ft. Main-line inflow p1 2.44 / 2.36 / 2.01 veh/s in
-# 5-minute windows, on-ramp ~6 % of vehicles. The first US-101 Global_Time is 1118846979700 = 07:49:39.7 PDT;
+# auxiliary lane 560-1,430 ft. The off-ramp diverges downstream of ~1,340-1,430 ft, and its traffic has left
+# lane 6 by ~1,336 ft (the lane-6 samples' 99.5 % quantile): exiting vehicles move onto it from 1,150 ft (a move
+# confined to 1,300-1,430 ft made them brake for the end of lane 6 and queued the auxiliary lane, which made
+# segment 3 the slowest of US-101 p1 instead of segment 1). Main-line inflow p1 2.44 / 2.36 / 2.01 veh/s in
+# 5-minute windows, on-ramp 6.4 % (p1) and 6.0 % (p2) of vehicles. The first US-101 Global_Time is 1118846979700 = 07:49:39.7 PDT;
 # p2 starts 08:04:03.0. Heading: southbound US-101 at the Hollywood section runs south-east.
 US101 = Site(
     name="us-101",
@@ -167,20 +176,24 @@ US101 = Site(
     ramp_merge_from_ft=560.0,
     ramp_target_lane=6,
     off_lane=8,
-    off_span_ft=(1300.0, 1760.0),
+    off_span_ft=(1150.0, 1760.0),
     exit_share=0.1,
     ramp_exit_share=0.65,
     entry_lane_shares=(0.21, 0.21, 0.2, 0.19, 0.19),
     heading_deg=-38.0,
     origin_ft=(6451137.641, 1873344.962),
     periods=(
-        # p1: the merge and weave slow the upstream half; the downstream end runs at 17-20 m/s for ~9 min, sags,
-        # then breaks down at ~750-810 s (facts §2.2 "Regime").
-        _period("us-101", 0, _pdt(2005, 6, 15, 7, 50), 20.3, 12, (2.44, 2.36, 2.01), 0.2,
-                ((0, 19.0, 1.0), (540, 18.0, 1.0), (660, 13.0, 1.2), (780, 9.0, 1.35), (900, 8.0, 1.35)), 0.035,
-                0.82, 21.0),
+        # p1: the on-ramp merge holds the traffic back (facts §2.2 segment speeds: segment 1 the slowest, speeds
+        # rising towards the exit in every 5 minutes): a capacity drop at 480-800 ft (the merge taper and the start
+        # of the weave), growing over the period, with a queue upstream of it; the downstream end runs at 17-20 m/s
+        # for ~9 min, sags, then breaks down at ~750-810 s (facts §2.2 "Regime"). Ramp demand 0.14 veh/s: 6.4 % of
+        # the vehicles recorded (facts §2.2).
+        _period("us-101", 0, _pdt(2005, 6, 15, 7, 50), 20.3, 12, (2.44, 2.36, 2.01), 0.14,
+                ((0, 19.0, 1.0), (540, 18.0, 1.0), (600, 13.0, 1.3), (690, 9.0, 1.55), (900, 8.5, 1.55)), 0.035,
+                0.76, 22.5, drop_ft=(480.0, 800.0),
+                drop=((-120, 1.45), (0, 1.35), (300, 1.4), (600, 1.45), (750, 1.6), (900, 1.6))),
         _period("us-101", 1, _pdt(2005, 6, 15, 8, 5), 57.0, 30, (2.25, 2.2, 2.2), 0.17,
-                ((0, 14.0, 1.25), (900, 14.0, 1.25)), 0.035, 0.8, 24.0),
+                ((0, 14.0, 1.32), (900, 14.0, 1.32)), 0.035, 0.8, 24.0),
         _period("us-101", 2, _pdt(2005, 6, 15, 8, 20), 40.0, 25, (2.2, 2.2, 2.2), 0.17,
                 ((0, 14.0, 1.3), (900, 14.0, 1.3)), 0.035, 0.76, 24.0),
     ),
