@@ -1,0 +1,100 @@
+"""A re-run of the ETL whose only damage is one flipped byte of one published Parquet file: its wall time, the
+steps skipped, whether ngsim.duckdb was rewritten (its inode or modification time changed) and whether the
+warehouse verifies against its manifest afterwards. Issue 11: such a re-run must not copy and publish the whole
+DuckDB file again.
+
+    .venv/bin/python bench/etl_damaged_rerun.py [--raw DIR] [--code DIR] [--runs 2]
+
+``--raw``: the six raw files (default: bench/etl_vs_copy.py's full-scale folder
+``warehouse/bench/raw-fhwa-txt-15min-seed0``, simulated first if it is not there, not timed). ``--code``: the
+folder whose ``pipelines/``, ``schemas/`` and ``sql/`` run (default: this checkout; a ``git archive`` of another
+commit gives a before/after in one slot). The warehouse is built once, not timed, in a temporary folder; each
+run flips a byte of ``train/tracks.parquet`` and runs the ETL again in a fresh interpreter. The 1-minute load
+average is printed beside each run (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+BUILD = r"""
+import sys
+sys.path.insert(0, {code!r})
+from pathlib import Path
+from pipelines.config import EtlConfig
+from pipelines.etl import run_sequence
+run_sequence(Path({raw!r}), Path({wh!r}), EtlConfig(), code_root=Path({code!r}))
+"""
+
+RERUN = r"""
+import json, os, sys, time
+sys.path.insert(0, {code!r})
+from pathlib import Path
+from pipelines.config import EtlConfig
+from pipelines.etl import run_sequence
+from pipelines.integrity import verify_warehouse
+from schemas.warehouse import Warehouse
+wh = Warehouse(Path({wh!r}))
+victim = wh.current_splits() / "train" / "tracks.parquet"
+data = bytearray(victim.read_bytes())
+data[len(data) // 2] ^= 0xFF
+victim.write_bytes(bytes(data))
+before = wh.db_path.stat()
+load = os.getloadavg()[0]
+t0 = time.perf_counter()
+result = run_sequence(Path({raw!r}), wh.root, EtlConfig(), code_root=Path({code!r}))
+seconds = time.perf_counter() - t0
+after = wh.db_path.stat()
+print(json.dumps({{"seconds": seconds, "skipped": len(result.skipped), "steps": len(result.steps),
+                  "rewritten": (before.st_ino, before.st_mtime_ns) != (after.st_ino, after.st_mtime_ns),
+                  "verified": verify_warehouse(wh.root).ok, "load_before": load, "load_after": os.getloadavg()[0]}}))
+"""
+
+
+def child(code: str) -> dict:
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if proc.returncode != 0:
+        sys.exit(f"child failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+    lines = proc.stdout.strip().splitlines()
+    return json.loads(lines[-1]) if lines and lines[-1].startswith("{") else {}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--raw", type=Path, default=REPO / "warehouse" / "bench" / "raw-fhwa-txt-15min-seed0")
+    ap.add_argument("--code", type=Path, default=REPO)
+    ap.add_argument("--runs", type=int, default=2)
+    args = ap.parse_args()
+    code, raw = str(args.code.resolve()), args.raw.resolve()
+    if len(list(raw.glob("*.txt"))) != 6:
+        print(f"simulating six 15-minute files into {raw} (not timed) ...", flush=True)
+        sys.path.insert(0, str(REPO))
+        from pipelines.synth import write_dataset
+
+        write_dataset(raw, seed=0, minutes=15.0)
+    work = Path(tempfile.mkdtemp(prefix="etl-damaged-", dir=REPO / "warehouse" if (REPO / "warehouse").is_dir() else None))
+    try:
+        wh = str(work / "wh")
+        child(BUILD.format(code=code, raw=str(raw), wh=wh))
+        print(f"code {code}, raw {raw} ({sum(p.stat().st_size for p in raw.glob('*.txt')) / 1e6:,.0f} MB)")
+        for run in range(1, args.runs + 1):
+            out = child(RERUN.format(code=code, raw=str(raw), wh=wh))
+            print(f"run {run}: re-run with one split file damaged {out['seconds']:.1f} s, {out['skipped']} of "
+                  f"{out['steps']} steps skipped, ngsim.duckdb rewritten: {out['rewritten']}, verified after: "
+                  f"{out['verified']}; load average {out['load_before']:.2f} before, {out['load_after']:.2f} after, "
+                  f"{os.cpu_count()} cores")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
