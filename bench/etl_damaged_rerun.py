@@ -3,13 +3,14 @@ steps skipped, whether ngsim.duckdb was rewritten (its inode or modification tim
 warehouse verifies against its manifest afterwards. Issue 11: such a re-run must not copy and publish the whole
 DuckDB file again.
 
-    .venv/bin/python bench/etl_damaged_rerun.py [--raw DIR] [--code DIR] [--runs 2]
+    .venv/bin/python bench/etl_damaged_rerun.py [--raw DIR] [--code DIR] [--runs 2] [--warehouse DIR]
 
 ``--raw``: the six raw files (default: bench/etl_vs_copy.py's full-scale folder
 ``warehouse/bench/raw-fhwa-txt-15min-seed0``, simulated first if it is not there, not timed). ``--code``: the
 folder whose ``pipelines/``, ``schemas/`` and ``sql/`` run (default: this checkout; a ``git archive`` of another
-commit gives a before/after in one slot). The warehouse is built once, not timed, in a temporary folder; each
-run flips a byte of ``train/tracks.parquet`` and runs the ETL again in a fresh interpreter. The 1-minute load
+commit gives a before/after in one slot). The warehouse is built once, not timed, in a temporary folder (or in
+``--warehouse``, kept, and used as it is when it holds ngsim.duckdb already: build it beforehand); each run
+flips a byte of ``train/tracks.parquet`` and runs the ETL again in a fresh interpreter. The 1-minute load
 average is printed beside each run (the machine is shared).
 """
 
@@ -73,6 +74,7 @@ def main() -> None:
     ap.add_argument("--raw", type=Path, default=REPO / "warehouse" / "bench" / "raw-fhwa-txt-15min-seed0")
     ap.add_argument("--code", type=Path, default=REPO)
     ap.add_argument("--runs", type=int, default=2)
+    ap.add_argument("--warehouse", type=Path, default=None, help="build into (or reuse) this warehouse, kept")
     args = ap.parse_args()
     code, raw = str(args.code.resolve()), args.raw.resolve()
     if len(list(raw.glob("*.txt"))) != 6:
@@ -83,8 +85,9 @@ def main() -> None:
         write_dataset(raw, seed=0, minutes=15.0)
     work = Path(tempfile.mkdtemp(prefix="etl-damaged-", dir=REPO / "warehouse" if (REPO / "warehouse").is_dir() else None))
     try:
-        wh = str(work / "wh")
-        child(BUILD.format(code=code, raw=str(raw), wh=wh))
+        wh = str(args.warehouse.resolve() if args.warehouse else work / "wh")
+        if not (Path(wh) / "ngsim.duckdb").exists():
+            child(BUILD.format(code=code, raw=str(raw), wh=wh))
         print(f"code {code}, raw {raw} ({sum(p.stat().st_size for p in raw.glob('*.txt')) / 1e6:,.0f} MB)")
         for run in range(1, args.runs + 1):
             out = child(RERUN.format(code=code, raw=str(raw), wh=wh))
