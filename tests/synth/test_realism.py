@@ -116,16 +116,16 @@ def test_gaps_and_spacing(frames):
     # 0.99 s at 10-14 m/s, ratio 1.5; tolerance: ratio above 1.1, where drivers alike in slow traffic give about 1)
     iqr = {r.target.name: r.value for r in us if "p75-p25" in r.target.name}
     assert iqr["net time gap p75-p25, 2-4 m/s"] > 1.1 * iqr["net time gap p75-p25, 10-14 m/s"], iqr
-    # Stopped traffic with a standstill spacing near 5.6 m: US-101 p2 with at least realism.MIN_STOPPED_ROWS stopped
-    # rows (the 15-minute table's rule), I-80 p2 (17:00 stop-and-go, facts §2.2) with at least half as many: a
-    # 3-minute file sees one or two wave troughs, and with I-80's lane 1 HOV-only its stopped rows there are 104-148
-    # (simulator 2.3 variants, seed 0). US-101 p1's first 3 minutes are no longer checked for stops: in simulator
-    # 2.2 they came from the queue at the end of the auxiliary lane, and facts §2.2 has those minutes at 10-18 m/s.
-    for key, need in (("us-101 p2", realism.MIN_STOPPED_ROWS), ("i-80", realism.MIN_STOPPED_ROWS // 2)):
-        stopped = realism.stopped_rows(frames[key])
-        assert stopped.height >= need, (key, stopped.height)
-        sp = float(stopped["space_headway"].median()) * 0.3048
-        assert 4.0 <= sp <= 7.2, (key, sp)
+    # Stopped traffic with a standstill spacing near 5.6 m, in US-101 p2, with at least realism.MIN_STOPPED_ROWS
+    # stopped rows (the 15-minute table's rule). Not checked here any more: US-101 p1, whose stops in simulator 2.2
+    # came from the queue at the end of the auxiliary lane (facts §2.2 has its first minutes at 10-18 m/s), and I-80
+    # p2, where a 3-minute file sees one or two wave troughs and whether they reach standstill is luck (simulator 2.3
+    # with I-80's lane 1 HOV-only: 52-345 stopped rows by seed and variant); its stop-and-go is checked by
+    # test_i80_stop_and_go, its standstill spacing by the 15-minute table.
+    stopped = realism.stopped_rows(frames["us-101 p2"])
+    assert stopped.height >= realism.MIN_STOPPED_ROWS, stopped.height
+    sp = realism.standstill_spacing(frames["us-101 p2"])
+    assert 4.0 <= sp <= 7.2, sp
 
 
 def test_i80_entry_lanes(frames):
