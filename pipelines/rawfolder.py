@@ -65,23 +65,6 @@ def require_readable_file(path: Path) -> None:
     raise IngestError(f"{path} is {kind}; {remedy}: move it out of the raw folder")
 
 
-def raw_layouts(files: list[Path]) -> dict[Path, Layout]:
-    """The layout of each raw file from its first :data:`HEAD_BYTES`; IngestError naming the first file that is
-    empty or in none of the known layouts (a folder of other files fails here, before anything starts)."""
-    layouts = {}
-    for path in files:
-        try:
-            with open(path, "rb") as fh:
-                head = fh.read(HEAD_BYTES)
-        except OSError as exc:
-            raise IngestError(f"{path}: cannot be read ({exc.strerror or exc})") from None
-        if not head.strip():
-            raise IngestError(f"{path.name}: the file is empty ({path.stat().st_size} bytes); expected NGSIM "
-                              "trajectory rows")
-        layouts[path] = detect_layout(path.name, head)
-    return layouts
-
-
 @dataclass(frozen=True)
 class Layout:
     """A recognised layout: its name, its columns in file order (contract names; 'location' for the combined
@@ -154,3 +137,20 @@ def detect_layout(name: str, head: bytes) -> Layout:
         f"{name}: unknown layout: line {number} starts {first[:80]!r} ({len(first.split())} whitespace-separated "
         f"fields, {first.count(',') + 1} comma-separated); expected one of: {expected_layouts()}"
     )
+
+
+def raw_layouts(files: list[Path]) -> dict[Path, Layout]:
+    """The layout of each raw file from its first :data:`HEAD_BYTES`; IngestError naming the first file that is
+    empty or in none of the known layouts (a folder of other files fails here, before anything starts)."""
+    layouts = {}
+    for path in files:
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(HEAD_BYTES)
+        except OSError as exc:
+            raise IngestError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+        if not head.strip():
+            raise IngestError(f"{path.name}: the file is empty ({path.stat().st_size} bytes); expected NGSIM "
+                              "trajectory rows")
+        layouts[path] = detect_layout(path.name, head)
+    return layouts
