@@ -11,9 +11,10 @@ How a period is made (``shared/spec/ngsim-traffic-facts.md``, cited as "facts §
   discretionary or mandatory (ramp merges, leaving the auxiliary lane before it ends, reaching the off-ramp).
   A vehicle that must merge and finds no gap noses in, and the vehicle behind it in the target lane yields.
   On-ramp vehicles merge the way congested I-80 merges do (facts §2.2, §4.3): on the acceleration lane they
-  follow the vehicle they would merge behind, accept gaps by critical time gaps, are let in by a vehicle behind
-  at about their speed, and keep a short gap after the merge that relaxes over ~10 s; through traffic leaves
-  the merge lane ahead of the gore.
+  close up to the vehicle they would merge behind, decide every 0.2 s, take the first gap that passes the
+  critical time gaps, are let in by a vehicle behind at about their speed, and keep a short gap after the merge
+  that relaxes over ~10 s (so does the vehicle behind them); through traffic leaves the merge lane ahead of the
+  gore. I-80's HOV lane takes only the vehicles that enter on it.
   A lane change is a minimum-jerk lateral motion of 2-7 s; until its front centre crosses the lane line the
   vehicle counts as a leader in both lanes, so nobody runs into it. Lane_ID switches when the front centre crosses the lane line.
 - The road starts populated at a congested equilibrium and is warmed up before the recording window opens.
@@ -59,7 +60,10 @@ and tracking glitches instead of per-frame jitter (frame.py), I-80's HOV lane at
 I-80 p2-p3 waves that hold standstill (sites.py)).
 2.3: US-101 p1's capacity drop at the on-ramp merge (sites.Period.drop, DROP_RAMP_M) with a queue upstream of it,
 exiting vehicles moving onto the US-101 off-ramp from 1,150 ft, US-101 p1 ramp demand 0.14 veh/s, p1/p2 bottlenecks
-retuned (sites.py); tracking glitches 0.3/s of 0.65 ft (frame.py)."""
+retuned (sites.py); tracking glitches 0.3/s of 0.65 ft (frame.py); I-80 merge decisions every 0.2 s (MERGE_EVERY)
+at the facts' critical gaps (0.24 / 0.34 s, plus 0.3 m), gap seeking up to the tail of the vehicle to merge behind
+(SYNC_T_FACTOR 0.1), the follower of a merged vehicle accepting half of its whole desired gap instead of half its
+time gap, I-80's lane 1 for HOV vehicles only."""
 DT = 0.1
 """Time step = NGSIM frame, s (10 Hz)."""
 UPSTREAM_M = 100.0
@@ -81,6 +85,9 @@ NOISE_EVERY = 5
 LC_EVERY = 10
 """Steps between two MOBIL decisions (1 s)."""
 LC_COOLDOWN_S = 4.0
+MERGE_EVERY = 2
+"""Steps between two merge decisions of an on-ramp vehicle on an acceleration lane into a through lane (0.2 s):
+a gap passing it at a few m/s is acceptable for well under a second, and it takes the first one that is."""
 LC_THRESHOLD = 1.4
 """MOBIL threshold of a discretionary change, m/s² (with LC_NOISE it sets the rate of discretionary changes)."""
 LC_NOISE = 0.2
@@ -91,9 +98,11 @@ MERGE_AVOID = 1.2
 """Incentive, m/s², for through traffic to leave (and not to enter) the through lane that on-ramp vehicles merge
 into (I-80 lane 6), from MERGE_AVOID_BEFORE_M upstream of the gore to the end of the acceleration lane."""
 MERGE_AVOID_BEFORE_M = 150.0
-MERGE_CRIT_LEAD_S = 0.3
-MERGE_CRIT_LAG_S = 0.4
+MERGE_CRIT_LEAD_S = 0.24
+MERGE_CRIT_LAG_S = 0.34
 """Critical lead and lag time gaps of an on-ramp merge, s (facts §4.3: 0.24 s and 0.34 s, joint ML, I-80)."""
+MERGE_MIN_GAP_M = 0.3
+"""Room an on-ramp vehicle also needs ahead and behind, m (at a crawl the critical time gaps alone leave none)."""
 NOSE_RAMP_M = 30.0
 """Within this distance of the end of the acceleration lane an on-ramp vehicle with no acceptable gap noses in."""
 COURTESY_DV = 2.0
@@ -105,16 +114,21 @@ MERGE_END_MARGIN_M = 0.5
 MERGE_RELAX_S = 10.0
 MERGE_RELAX_T0 = 0.3
 MERGE_RELAX_LAG0 = 0.5
-"""Right after a merge from the on-ramp, the merged vehicle's time gap is MERGE_RELAX_T0 of its own and that of the
-vehicle behind it MERGE_RELAX_LAG0 of its own; both relax back linearly over MERGE_RELAX_S (facts §4.3: the new
-leader gap is about 0.58 and the new follower gap about 0.77 of the normal gap right after an I-80 merge, and
-both recover to about 0.88 within 10 s; the factors are lower than those gap ratios because the measured gaps
-include the standstill and s1 terms, which do not shrink)."""
+"""Right after a merge from the on-ramp, the merged vehicle's time gap is MERGE_RELAX_T0 of its own, and the vehicle
+behind it accepts MERGE_RELAX_LAG0 of its whole desired gap (it answers its gap as if it were 1/MERGE_RELAX_LAG0
+times longer); both relax back linearly over MERGE_RELAX_S (facts §4.3: the new leader gap is about 0.58 and the
+new follower gap about 0.77 of the normal gap right after an I-80 merge, and both recover to about 0.88 within
+10 s). The merged vehicle's factor is lower than 0.58 because its measured gap includes the standstill and s1
+terms, which do not shrink. The follower's is lower than 0.77 because the merge is measured where the merging
+vehicle crosses the lane line, 1-3 s after the follower first reacts: at 0.77 it brakes harder in that time
+and the accepted lag gap comes out at 2.1-2.9 s on 6-minute runs (facts 1.68 s), at 0.5 at 1.9-2.5 s."""
 EXIT_LANE_POWER = 3.0
 """How strongly off-ramp traffic enters on the right-hand lanes (the exit share of main lane k grows as k**power)."""
 HOV_TIME_GAP_FACTOR = 0.5
-SYNC_T_FACTOR = 0.5
-"""A merging driver's time gap to the vehicle it means to merge behind, as a share of its own T."""
+SYNC_T_FACTOR = 0.1
+"""A merging driver's time gap to the vehicle it means to merge behind, as a share of its own T: it closes up to
+that vehicle's tail, so that the gap behind it is the one it can take (at 0.5 T it hung back beside the next
+vehicle, and the lead gaps it took were 0.1-0.5 s longer on 6-minute runs)."""
 SYNC_B = 2.0
 """The hardest braking, m/s², with which an on-ramp vehicle falls back behind that vehicle."""
 LC_BASE_S = 4.0
@@ -127,8 +141,8 @@ MAX_LANES = 16
 # Rows of the state matrix S.
 (F_W, F_ID, F_HASH, F_Y, F_V, F_X, F_LANE, F_LC, F_LCO, F_LCT0, F_LCDUR, F_LCX0, F_LCX1, F_LCEND, F_LEN, F_V0,
  F_T, F_S0, F_A, F_B, F_POL, F_EXIT, F_RAMP, F_ENTRY, F_FIRST, F_WISH, F_LCS, F_WA1, F_WF1, F_WP1, F_WA2, F_WF2,
- F_WP2, F_ACC, F_VF, F_NOISE) = range(36)
-N_FIELDS = 36
+ F_WP2, F_ACC, F_VF, F_NOISE, F_HOV) = range(37)
+N_FIELDS = 37
 KEY_LANE = 1.0e5
 KEY_SHIFT = 2000.0
 _U53 = float(2**53)
@@ -318,6 +332,8 @@ class World:
         share = np.where(ramp, self.site.ramp_exit_share, self.site.exit_share * self.exit_weight[lanes.astype(int)])
         C[F_EXIT] = p["u_exit"][ids] < share
         C[F_RAMP] = ramp
+        # I-80's lane 1 is an HOV lane (facts §1.2): the vehicles that enter on it are the ones allowed on it.
+        C[F_HOV] = lanes == (self.site.hov_lane or -1)
         C[F_ENTRY] = np.where(ramp, self.g.ramp_start, 0.0)
         C[F_FIRST] = -1
         C[F_LCS] = p["lc_scale"][ids]
@@ -369,6 +385,7 @@ class Simulation:
         # Where the on-ramp merges into a through lane (I-80) rather than an auxiliary lane (US-101, whose weave
         # is calibrated on the plain MOBIL merge), the merge logic of SIM_VERSION 2.2 applies.
         self.through_merge = arr(lambda g: g.site.ramp_target_lane <= g.main, bool)
+        self.any_through_merge = bool(self.through_merge.any())
         self.aux = arr(lambda g: g.aux, np.int64)
         self.aux_start = arr(lambda g: g.aux_start)
         self.aux_end = arr(lambda g: g.aux_end)
@@ -452,7 +469,8 @@ class Simulation:
         dfac = np.array([x.dfac[min(step, x.max_steps)] for x in self.worlds])[w]
         dw = np.clip(np.minimum(y - self.drop_y0[w], self.drop_y1[w] - y) / DROP_RAMP_M, 0.0, 1.0)
         T = T * (1.0 + dw * (dfac - 1.0))
-        # I-80's lane 1 is an HOV lane: it carries 24.7 % of the entering vehicles (facts §2.2) at shorter gaps.
+        # I-80's lane 1 is an HOV lane: it carries 24.7 % of the entering vehicles (facts §2.2) at shorter gaps, and
+        # only the vehicles that enter on it use it (F_HOV, see _lane_changes).
         T = np.where(lane == self.hov[w], T * HOV_TIME_GAP_FACTOR, T)
         # A vehicle that has just merged from the on-ramp keeps a short gap to its new leader and relaxes to its
         # own time gap over MERGE_RELAX_S (facts §4.3: the new leader gap is about 0.58 of the normal gap right
@@ -523,7 +541,9 @@ class Simulation:
             gap = np.where(use_end, gap_end, gap)
             dv = np.where(use_end, v[i], dv)
             al = np.where(use_end, 0.0, al)
-            Ti = T[i] * np.where(has & ~use_end, lag_relax[ldc], 1.0)
+            # Right behind a vehicle that has just merged, a driver accepts lag_relax of its normal gap.
+            gap = np.where(has & ~use_end, gap / lag_relax[ldc], gap)
+            Ti = T[i]
             # Drivers on an acceleration lane that ends in a taper run closer to its end than to a stopped vehicle.
             Ti = np.where(use_end & self.through_merge[w[i]], Ti * LANE_END_T_FACTOR, Ti)
             return idm(v[i], v0[i], Ti, s0[i], a[i], b[i], gap, dv, al)
@@ -561,8 +581,9 @@ class Simulation:
         acc = acc + ACC_NOISE_SD * S[F_NOISE] * np.minimum(v / 2.0, 1.0)
 
         # ---- lane changes (MOBIL), once a second ----
-        if step % LC_EVERY == 0:
-            self._lane_changes(step, t, acc, w, lane, lc, v0, T, skeys, sown, slane_key, rank, lead_e)
+        if step % LC_EVERY == 0 or (step % MERGE_EVERY == 0 and self.any_through_merge):
+            self._lane_changes(step, t, acc, w, lane, lc, v0, T, skeys, sown, slane_key, rank, lead_e,
+                               merges_only=step % LC_EVERY != 0)
             lane = S[F_LANE].astype(np.int64)
 
         # ---- record the state at t (with the acceleration applied over the next step) ----
@@ -645,7 +666,10 @@ class Simulation:
         posc = np.minimum(pos, m - 1)
         return np.where((pos < m) & (slane_key[posc] == key), sown[posc], -1)
 
-    def _lane_changes(self, step, t, acc, w, lane, lc, v0, T, skeys, sown, slane_key, rank, lead_e):
+    def _lane_changes(self, step, t, acc, w, lane, lc, v0, T, skeys, sown, slane_key, rank, lead_e,
+                      merges_only=False):
+        """MOBIL decisions of every vehicle, or (merges_only) of the on-ramp vehicles that merge into a through
+        lane only."""
         S = self.S
         y, v, length = S[F_Y], S[F_V], S[F_LEN]
         s0, a, b, pol = S[F_S0], S[F_A], S[F_B], S[F_POL]
@@ -656,7 +680,12 @@ class Simulation:
         eligible &= (v > 0.3) | (lane == ramp_w) | (lane == aux_w) | exiting
         # Not right at the entry point, where vehicles are being inserted.
         eligible &= y > -UPSTREAM_M + 20.0
-        S[F_WISH] = 0
+        if merges_only:
+            scope = (lane == ramp_w) & self.through_merge[w]
+            eligible &= scope
+            S[F_WISH, scope] = 0
+        else:
+            S[F_WISH] = 0
         cand = np.flatnonzero(eligible)
         if not len(cand):
             return
@@ -706,6 +735,10 @@ class Simulation:
             valid |= (tgt == off) & (lc_ == aux) & ex & (yc >= self.off_start[wc]) & (yc < self.aux_end[wc])
             # exiters do not move left; through traffic does not take the off-ramp
             valid &= ~(ex & (d < 0) & (lc_ != ramp))
+            # Only HOV vehicles enter the HOV lane (facts §1.2: I-80 lane 1; the periods lie in its HOV hours).
+            # Open to all, it was the fast lane at its short gaps and lanes 2-6 emptied into it: 12 left changes
+            # among lanes 1-5 for each right one in I-80 p1 (issue 10: about 3.5).
+            valid &= ~((tgt == self.hov[wc]) & (S[F_HOV, cand] == 0))
             if not valid.any():
                 continue
             # Mandatory moves and their urgency (m/s², grows towards the deadline).
@@ -749,7 +782,7 @@ class Simulation:
             safe = (gap_f > s_min + close_f) & (gap_b > s_min + close_b) & (a_nf_new > -b_safe) & (a_self_new > -b_safe)
             # An on-ramp vehicle accepts a gap by its critical time gaps instead (facts §4.3: I-80 critical gaps
             # 0.24 s lead, 0.34 s lag), with room for either to brake to the other's speed at b_safe.
-            merge_ok = (gap_f > s_min + vc * MERGE_CRIT_LEAD_S + close_f) & (gap_b > s_min + v_f * MERGE_CRIT_LAG_S + close_b)
+            merge_ok = (gap_f > MERGE_MIN_GAP_M + vc * MERGE_CRIT_LEAD_S + close_f) & (gap_b > MERGE_MIN_GAP_M + v_f * MERGE_CRIT_LAG_S + close_b)
             through = self.through_merge[wc]
             safe = np.where((lc_ == ramp) & through, merge_ok, safe)
             p_eff = np.where(mand, 0.1, pol[ci])
