@@ -113,7 +113,7 @@ def _read_dataset(con: duckdb.DuckDBPyConnection, dataset: int,
 
 class _SplitFile:
     """One Parquet file of a split, written a dataset at a time (row groups in dataset order). The writes run
-    on ``writer``, one thread shared by all files (pyarrow releases the GIL while it encodes), so the next
+    on ``writer``, one thread per split shared by its files (pyarrow releases the GIL while it encodes), so the next
     dataset is read while the last one is written."""
 
     def __init__(self, path: Path, columns: dict[str, str], writer: ThreadPoolExecutor) -> None:
@@ -183,7 +183,8 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
             shutil.rmtree(staged)
         staged.mkdir(parents=True)
         files: list[_SplitFile] = []
-        writer = ThreadPoolExecutor(max_workers=1)
+        # one writer thread per split: a split's files are written in dataset order, the splits side by side
+        writers = {split: ThreadPoolExecutor(max_workers=1) for split in SPLITS}
         # the tables are final: their content hashes for the manifest are computed while the splits are written
         hasher = ThreadPoolExecutor(max_workers=1)
         table_hashes = hasher.submit(_table_checksums, con)
@@ -193,9 +194,9 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
             samples: dict[str, _SplitFile] = {}
             tracks: dict[str, _SplitFile] = {}
             for split in SPLITS:  # each writer registered as it opens, so that an error closes those open
-                samples[split] = _SplitFile(staged / split / "samples.parquet", SAMPLE_COLUMNS, writer)
+                samples[split] = _SplitFile(staged / split / "samples.parquet", SAMPLE_COLUMNS, writers[split])
                 files.append(samples[split])
-                tracks[split] = _SplitFile(staged / split / "tracks.parquet", TRACK_COLUMNS, writer)
+                tracks[split] = _SplitFile(staged / split / "tracks.parquet", TRACK_COLUMNS, writers[split])
                 files.append(tracks[split])
             offsets: dict[str, list[pl.DataFrame]] = {s: [] for s in SPLITS}
             all_vehicles = con.sql("select dataset_id, vehicle_id, split from splits.vehicles").pl()
@@ -253,11 +254,18 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
             shutil.rmtree(staged, ignore_errors=True)
             raise
         finally:
-            writer.shutdown(wait=True)
+            for writer in writers.values():
+                writer.shutdown(wait=True)
             hasher.shutdown(wait=True)
-        if not read_only:
-            con.execute(f"create or replace view splits.tracks as {sql_text(PUBLISH_SQL[0])}")
-            write_comments(con)  # COMMENT ON every table, view and column, from the schemas (catalog only, no row)
+        if not read_only:  # in one transaction: one commit, not one per COMMENT (0.06 s for 201, not 0.8-0.9)
+            con.execute("begin transaction")
+            try:
+                con.execute(f"create or replace view splits.tracks as {sql_text(PUBLISH_SQL[0])}")
+                write_comments(con)  # COMMENT ON every table, view and column, from the schemas (catalog only)
+                con.execute("commit")
+            except BaseException:
+                con.execute("rollback")
+                raise
     warehouse.publish_splits(staged, version)
     written = sum(f.rows for f in samples.values())
     return [StageReport("publish splits", f"splits/{version}", written, written, {}, notes, timer.seconds)]

@@ -7,7 +7,7 @@ import duckdb
 import numpy as np
 
 from pipelines.stages.common import sql_text
-from pipelines.stages.s2_features_maneuvers import label
+from pipelines.stages.s2_features_maneuvers import label, label_in_halves
 from pipelines.stages.s3_features_neighbour_grid import fill_grid
 from schemas.features import GRID_COLUMNS
 
@@ -63,3 +63,18 @@ def test_grid_table_ddl_matches_the_validated_frame():
     con.close()
     keys = [("dataset_id", "TINYINT"), ("vehicle_id", "INTEGER"), ("frame_id", "INTEGER"), ("line_number", "INTEGER")]
     assert got == keys + [(c, "INTEGER") for c in GRID_COLUMNS]
+
+
+def test_labels_of_the_two_halves_are_the_labels_of_the_whole():
+    """label_in_halves cuts the table at a vehicle's first row: the same labels as one pass, whether the cut
+    falls inside the middle vehicle or not, with lane changes and braking near the cut."""
+    rng = np.random.default_rng(7)
+    for lengths in ([50, 130, 7, 90, 64], [400], [1, 1, 300, 2]):
+        row_pos = np.concatenate([np.arange(k) for k in lengths]).astype(np.int32)
+        rows = np.concatenate([np.full(k, k) for k in lengths]).astype(np.int32)
+        frame = np.concatenate([np.sort(rng.choice(200, k, replace=k > 200)) for k in lengths]).astype(np.int32)
+        lane = rng.integers(1, 4, row_pos.size).astype(np.int8)
+        y = np.cumsum(rng.uniform(0, 6, row_pos.size)).astype(np.float32)
+        whole = label(row_pos, rows, frame, lane, y)
+        halves = label_in_halves(row_pos, rows, frame, lane, y)
+        assert np.array_equal(whole[0], halves[0]) and np.array_equal(whole[1], halves[1])
