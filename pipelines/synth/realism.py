@@ -138,7 +138,8 @@ def split_tracks(df: pl.DataFrame) -> pl.DataFrame:
     dropped and a gap in its frames starts a new track; vehicle_id is renumbered by track. Needs the columns
     vehicle_id, frame_id, total_frames."""
     s = df.unique(["vehicle_id", "total_frames", "frame_id"]).sort("vehicle_id", "total_frames", "frame_id")
-    new = ((pl.col("vehicle_id") != pl.col("vehicle_id").shift(1)) | (pl.col("total_frames") != pl.col("total_frames").shift(1))
+    new = ((pl.col("vehicle_id") != pl.col("vehicle_id").shift(1))
+           | (pl.col("total_frames") != pl.col("total_frames").shift(1))
            | (pl.col("frame_id") != pl.col("frame_id").shift(1) + 1))
     return s.with_columns(vehicle_id=new.fill_null(True).cum_sum())
 

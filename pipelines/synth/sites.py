@@ -226,16 +226,20 @@ I80 = Site(
     heading_deg=94.77,
     origin_ft=_origin((16.884, 48.213), (6042842.116, 2133117.662), 94.77),
     periods=(
-        # p1 (16:00) is the transition, p2-p3 (17:00-17:30) full stop-and-go congestion (facts §2.2). In p2-p3 the
-        # cap swings by more than its base over a 260-s period: its slow phase holds the queue at standstill for a
-        # while (facts §2.2: downstream 30-s speeds down to 0.9 m/s; real stop-and-go has many stopped rows) and its
-        # fast phase lets it recover.
+        # p1 (16:00) is the transition, p2-p3 (17:00-17:30) full stop-and-go congestion (facts §2.2). In p1 the cap
+        # swings by 7.5 m/s under a 13 m/s plateau, so the transition has slow phases (facts §2.2: it has some
+        # stops). In p2-p3 the cap swings by more than its base over a 260-s period: its slow phase holds the queue
+        # at standstill for a while (facts §2.2: downstream 30-s speeds down to 0.9 m/s; real stop-and-go has many stopped rows) and its
+        # fast phase lets it recover. In full congestion nobody wants to go much faster than the waves let them: the
+        # drivers' desired speeds are capped at 16 m/s (v_max; facts §2.2: the downstream 30-s speeds top out at 10.1
+        # m/s; with 24 m/s the vehicles sped up to 14-15 m/s in the section's last 100 m, upstream of the capped
+        # stretch).
         _period("i-80", 0, _pdt(2005, 4, 13, 16, 0), 63.9, 12, (2.3, 2.3, 2.3), 0.26,
-                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.047, 0.9, 24.0, (3.0, 240.0)),
+                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.047, 0.9, 24.0, (7.5, 240.0, 13.0)),
         _period("i-80", 1, _pdt(2005, 4, 13, 17, 0), 30.4, 27, (2.2, 2.2, 2.2), 0.3,
-                ((0, 13.5, 1.0), (900, 13.0, 1.0)), 0.038, 1.05, 24.0, (15.0, 260.0, 14.0)),
+                ((0, 13.5, 1.0), (900, 13.0, 1.0)), 0.038, 1.05, 16.0, (15.0, 260.0, 14.0)),
         _period("i-80", 2, _pdt(2005, 4, 13, 17, 15), 45.0, 1813, (2.2, 2.2, 2.2), 0.3,
-                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.027, 1.15, 24.0, (15.0, 260.0, 13.5)),
+                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.027, 1.15, 16.0, (15.0, 260.0, 13.5)),
     ),
     hov_lane=1,
 )
