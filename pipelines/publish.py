@@ -43,11 +43,11 @@ def _samples_of(con: duckdb.DuckDBPyConnection, dataset: int) -> pl.DataFrame:
     tables are read as they are and the labels and grid ids of each sample row are gathered by its
     line_number (unique within a dataset): the same rows, in about half the time (tests/stages/test_outputs.py
     compares the two)."""
-    where = f"dataset_id = {int(dataset)}"
-    rows = con.sql(f"select * from splits.sample_rows where {where}").pl().sort("line_number")
+    where = {"dataset": int(dataset)}
+    rows = con.sql(sql_text("queries/publish_sample_rows"), params=where).pl().sort("line_number")
     lines = rows["line_number"].to_numpy()
-    labels = con.sql(f'select line_number, "lateral", longitudinal from features.maneuvers where {where}').pl()
-    grid = con.sql(f"select line_number, columns('^grid_\\d\\d$') from features.neighbour_grid where {where}").pl()
+    labels = con.sql(sql_text("queries/publish_maneuvers"), params=where).pl()
+    grid = con.sql(sql_text("queries/publish_grid"), params=where).pl()
     return pl.concat([
         rows.drop("line_number"),
         take_rows(labels.drop("line_number"), _positions(labels, lines, "features.maneuvers", dataset)),
@@ -199,7 +199,7 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
                 tracks[split] = _SplitFile(staged / split / "tracks.parquet", TRACK_COLUMNS, writers[split])
                 files.append(tracks[split])
             offsets: dict[str, list[pl.DataFrame]] = {s: [] for s in SPLITS}
-            all_vehicles = con.sql("select dataset_id, vehicle_id, split from splits.vehicles").pl()
+            all_vehicles = con.sql(sql_text("queries/publish_vehicle_splits")).pl()
             datasets = sorted(all_vehicles["dataset_id"].unique().to_list())
             with ThreadPoolExecutor(max_workers=READERS) as readers:
                 ahead = {i: readers.submit(_read_dataset, con, d, all_vehicles)
@@ -228,7 +228,7 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
                 vehicles.write_parquet(folder / "vehicles.parquet", compression="zstd")
                 _check_samples_have_tracks(con, folder)
                 vehicle_keys[split] = vehicles.select("dataset_id", "vehicle_id")
-                in_db = con.execute("select count(*) from splits.sample_rows where split = ?", [split]).fetchall()[0][0]
+                in_db = con.execute(sql_text("queries/publish_split_samples"), {"split": split}).fetchall()[0][0]
                 if in_db != samples[split].rows:
                     raise StageError(f"{folder}/samples.parquet has {samples[split].rows:,} rows, "
                                      f"splits.sample_rows {in_db:,} for {split}")
@@ -292,8 +292,7 @@ def _vehicle_offsets_chain(parts: list[pl.DataFrame]) -> pl.DataFrame:
 
 def _check_samples_have_tracks(con: duckdb.DuckDBPyConnection, folder: Path) -> None:
     orphans = con.execute(
-        "select distinct s.dataset_id, s.vehicle_id from read_parquet($samples) as s "
-        "anti join read_parquet($vehicles) as v using (dataset_id, vehicle_id) limit 5",
+        sql_text("queries/publish_orphan_samples"),
         {"samples": str(folder / "samples.parquet"), "vehicles": str(folder / "vehicles.parquet")},
     ).fetchall()
     if orphans:
