@@ -157,10 +157,11 @@ def _pdt(y: int, mo: int, d: int, h: int, mi: int) -> datetime:
 # US-101 southbound, 2005-06-15 (facts §1.1, §2). Main lanes: CAD lane lines ~11 ft apart with ~12 ft outer
 # lanes, 57 ft in total; auxiliary lane 12 ft. Ramp vehicles first appear at ~490-540 ft and lane-6 samples
 # span ~619-1,336 ft (replay environment 560-1,426 ft): on-ramp visible 440-640 ft, merging from 560 ft,
-# auxiliary lane 560-1,430 ft. The off-ramp diverges downstream of ~1,340-1,430 ft, and its traffic has left
-# lane 6 by ~1,336 ft (the lane-6 samples' 99.5 % quantile): exiting vehicles move onto it from 1,150 ft (a move
-# confined to 1,300-1,430 ft made them brake for the end of lane 6 and queued the auxiliary lane, which made
-# segment 3 the slowest of US-101 p1 instead of segment 1). Main-line inflow p1 2.44 / 2.36 / 2.01 veh/s in
+# auxiliary lane 560-1,430 ft. The off-ramp diverges downstream of ~1,340-1,430 ft, and the real lane-6 samples end
+# at ~1,336 ft (99.5 % quantile). Exiting vehicles move onto it from 1,150 ft: a move confined to 1,300-1,430 ft made
+# them brake for the end of lane 6 and queued the auxiliary lane, which made segment 3 the slowest of US-101 p1
+# instead of segment 1. Known deviation: they now show Lane_ID 8 from ~1,257 ft (median), upstream of the real
+# diverge, and through traffic on lane 6 still reaches ~1,430 ft. Main-line inflow p1 2.44 / 2.36 / 2.01 veh/s in
 # 5-minute windows, on-ramp 6.4 % (p1) and 6.0 % (p2) of vehicles. The first US-101 Global_Time is 1118846979700 = 07:49:39.7 PDT;
 # p2 starts 08:04:03.0. Heading: southbound US-101 at the Hollywood section runs south-east.
 US101 = Site(

@@ -134,11 +134,29 @@ def test_i80_entry_lanes(frames):
     assert 0.17 <= (first["lane_id"] == 1).mean() <= 0.32
 
 
+def test_i80_hov_lane_is_hov_only(frames):
+    # facts §1.2: I-80's lane 1 is an HOV lane; since simulator 2.3 only the vehicles entering on it use it (before,
+    # lanes 2-6 cascaded into it, the fast lane, and jammed it). No confirmed lane change (>= 1 s on each side) goes
+    # into lane 1, and no vehicle first recorded in another lane holds lane 1 for a second (a one-frame Lane_ID
+    # flicker near the lane line is measurement error, not a change).
+    df = frames["i-80"]
+    into_hov = realism.confirmed_changes(df).filter(pl.col("to_lane") == 1)
+    assert into_hov.height == 0, into_hov.head()
+    first_lane = realism.first_rows(df).select("vehicle_id", pl.col("lane_id").alias("first_lane"))
+    runs = (realism.sorted_tracks(df).with_columns(
+        run=(pl.col("lane_id") != pl.col("lane_id").shift(1)).fill_null(True).cum_sum().over("vehicle_id"))
+        .group_by("vehicle_id", "run").agg(pl.col("lane_id").first(), pl.len()))
+    intruders = runs.join(first_lane, on="vehicle_id").filter(
+        (pl.col("lane_id") == 1) & (pl.col("first_lane") != 1) & (pl.col("len") >= 10))
+    assert intruders.height == 0, intruders.head()
+
+
 def test_measurement_error_statistics(frames):
     # facts §4.3: 8.99 % of US-101 records above 3 m/s² (tolerance 5-14 %); more than one jerk sign change in 75 % of
     # 1-s windows (tolerance 50-95 %: v_Acc from a second difference of noisy positions gives 98 %). I-80 jerk beyond
     # 15 ft/s³ (the unit from the real rows, test below) in 22.8 %: not reached (simulator 2.3: 0.30-0.34 on this
-    # run, 0.33-0.39 at 15 minutes; the facts band is 17-29 %), so only a guard against getting worse: <= 0.40.
+    # 3-minute I-80 p2 run; at 15 minutes 0.33-0.34 at p2-p3 and 0.42-0.43 at p1, seeds 0-1; the facts band is
+    # 17-29 %), so on this run only a guard against getting worse: <= 0.40.
     # (Until simulator 2.2 this checked |jerk| > 15 m/s³, 14-32 %, the wrong unit.)
     us = realism.acceleration_stats(frames["us-101"])
     i80 = realism.acceleration_stats(frames["i-80"])
