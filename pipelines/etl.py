@@ -310,6 +310,7 @@ def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: 
     entered = False
     try:
         with wh.lock("ngsim.duckdb", wait=False):
+            wh.sweep_staged_splits()  # split folders a crashed publish left in .build/
             # the published files are checked against the manifest's checksums before any skip is trusted
             damaged_db, damaged_splits = integrity.published_damage(wh)
             recorded = None if damaged_db else recorded_run(wh, keys)

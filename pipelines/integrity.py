@@ -273,12 +273,11 @@ def verify_warehouse(warehouse_dir: Path) -> CheckReport:
     if not wh.db_path.exists():
         report.problems.append(f"{wh.db_path} is missing")
     else:
-        older, against = database_reference(wh, manifest)
+        older, problems = database_damage(wh, manifest)
         if older:
             report.problems.append(
                 f"{wh.db_path} holds data version {older}, the published splits {manifest['data_version']}: a run "
                 f"was stopped while publishing; `ngsim etl --warehouse {wh.root}` finishes it")
-        problems = database_problems(wh.db_path, against)
         report.problems += problems
         if manifest and "checksums" in manifest and not problems:
             report.checked.append(f"{len(manifest['checksums']['tables'])} tables of {wh.db_path.name} (content hash)")
@@ -331,8 +330,7 @@ def published_damage(wh: Warehouse) -> tuple[list[str], list[str]]:
     splits = [why] if manifest is None else verify_splits(wh.current_splits(), manifest)
     database = []
     if wh.db_path.exists():
-        _, against = database_reference(wh, manifest)  # an interrupted publish is not damage: this run finishes it
-        database = database_problems(wh.db_path, against)
+        _, database = database_damage(wh, manifest)  # an interrupted publish is not damage: this run finishes it
     return database, splits
 
 
@@ -342,8 +340,8 @@ def database_reference(wh: Warehouse, manifest: dict | None) -> tuple[str | None
     The database is checked against the manifest of the version it records only when that is a well-formed
     version whose kept manifest has table checksums; a made-up or forgotten version (the ``meta`` schema itself is
     not checksummed) is checked against the published manifest, so a tampered database is still damage. When the
-    published manifest cannot be read (a damaged ``splits/CURRENT``, say), the kept manifest of the version the
-    database records is the reference, if there is one: a re-run then trusts the database only once it matches."""
+    published manifest cannot be read (a damaged ``splits/``, or none), the kept manifest of the version the
+    database records is the reference (``splits/<version>/manifest.json``, else the copy in ``manifests/``)."""
     if manifest is None:
         own = recorded_version(wh.db_path)
         kept = version_manifest(wh, own) if own else None
@@ -354,6 +352,17 @@ def database_reference(wh: Warehouse, manifest: dict | None) -> tuple[str | None
         if previous is not None and isinstance(previous.get("checksums", {}).get("tables"), dict):
             return older, previous
     return None, manifest
+
+
+def database_damage(wh: Warehouse, manifest: dict | None) -> tuple[str | None, list[str]]:
+    """(the interrupted publish's data version or None, what is wrong with ngsim.duckdb). A database that
+    records a published data version of which no manifest with table checksums is left cannot be verified:
+    that is damage too (it is rebuilt from the raw files, never published from)."""
+    older, against = database_reference(wh, manifest)
+    if against is None and manifest is None and (own := recorded_version(wh.db_path)):
+        return None, [f"{wh.db_path} records data version {own}, but no manifest of that version is left "
+                      f"(splits/{own}/manifest.json, manifests/{own}.json) to check its tables against"]
+    return older, database_problems(wh.db_path, against)
 
 
 def recorded_version(db_path: Path) -> str | None:
@@ -383,14 +392,18 @@ def interrupted_publish(db_path: Path, manifest: dict | None) -> str | None:
 
 
 def version_manifest(wh: Warehouse, version: str) -> dict | None:
-    """The manifest of split version ``version`` if it is still kept (the last two are), else None."""
+    """The manifest of split version ``version`` if it is still kept (the last two are): its split folder's,
+    else the copy in ``manifests/`` (schemas.warehouse); None when neither can be read."""
     if not VERSION_PATTERN.fullmatch(version):
         return None  # never a path outside splits/
-    try:
-        manifest = json.loads((wh.splits_root / version / "manifest.json").read_bytes())
-    except (OSError, ValueError):
-        return None
-    return manifest if isinstance(manifest, dict) else None
+    for path in (wh.splits_root / version / "manifest.json", wh.manifests_root / f"{version}.json"):
+        try:
+            manifest = json.loads(path.read_bytes())
+        except (OSError, ValueError):
+            continue
+        if isinstance(manifest, dict):
+            return manifest
+    return None
 
 
 def datasets_report(db_path: Path) -> StageReport:

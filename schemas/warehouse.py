@@ -6,6 +6,8 @@ Layout of ``<root>`` (generated output, never committed):
 - ``eval.duckdb``: the model side's tables (schema ``eval``: ``eval.runs``, ``eval.results``).
 - ``splits/CURRENT``: the id of the published split version; ``splits/<version>/`` holds its Parquet files
   (see :mod:`schemas.splits` for the layout).
+- ``manifests/<version>.json``: a copy of each kept split version's manifest, outside ``splits/``, so that
+  ngsim.duckdb can still be checked against its table checksums when ``splits/`` is damaged or deleted.
 - ``models/<run id>/``: checkpoints and configs of training runs; ``reports/``: evaluation tables and plots.
 - ``.build/``: private work files of a writer in progress; anything left there after a crash is garbage.
 
@@ -18,6 +20,8 @@ sees the new one. A writer killed mid-way leaves the published file untouched.
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import fcntl
 import json
 import os
@@ -69,6 +73,10 @@ class Warehouse:
     @property
     def splits_root(self) -> Path:
         return self.root / "splits"
+
+    @property
+    def manifests_root(self) -> Path:
+        return self.root / "manifests"
 
     @property
     def models_dir(self) -> Path:
@@ -193,12 +201,24 @@ class Warehouse:
         beyond ``keep`` are removed; a reader holding an open Parquet file of one keeps its snapshot.
         """
         self.splits_root.mkdir(parents=True, exist_ok=True)
+        self.manifests_root.mkdir(parents=True, exist_ok=True)
+        copy = self.manifests_root / f".{version}.json.{uuid.uuid4().hex[:8]}"
+        copy.write_bytes((Path(staged) / "manifest.json").read_bytes())
+        os.replace(copy, self.manifests_root / f"{version}.json")
         target = self.splits_root / version
-        replaced = None
-        if target.exists():  # the same version written again (damaged splits): the old folder leaves in one rename
-            replaced = self.build_dir / f"{target.name}.replaced.{uuid.uuid4().hex[:8]}"
+        if not target.exists():
+            os.replace(staged, target)
+        elif exchange(staged, target):  # the same version written again (damaged splits): swapped in one step
+            shutil.rmtree(staged, ignore_errors=True)  # now the old folder
+        else:  # no atomic exchange here: the old folder leaves, the new one comes, the old one back on failure
+            replaced = self.build_dir / f"{Path(staged).name}.replaced.{uuid.uuid4().hex[:8]}"
             os.replace(target, replaced)
-        os.replace(staged, target)
+            try:
+                os.replace(staged, target)
+            except BaseException:
+                os.replace(replaced, target)
+                raise
+            shutil.rmtree(replaced, ignore_errors=True)
         tmp = self.splits_root / f".CURRENT.{uuid.uuid4().hex[:8]}"
         tmp.write_text(version + "\n")
         os.replace(tmp, self.splits_root / "CURRENT")
@@ -210,9 +230,39 @@ class Warehouse:
         )
         for old in versions[max(0, keep - 1):]:
             shutil.rmtree(old, ignore_errors=True)
-        if replaced is not None:
-            shutil.rmtree(replaced, ignore_errors=True)
+        copies = sorted(self.manifests_root.glob("*.json"), key=lambda p: p.stat().st_mtime, reverse=True)
+        for old in copies[keep:]:
+            old.unlink(missing_ok=True)
         return target
+
+    def sweep_staged_splits(self) -> None:
+        """Removes split folders left in :attr:`build_dir` by a crashed publish (``splits-*``: staged or replaced
+        ones); the caller holds the writer lock of ngsim.duckdb."""
+        for p in self.build_dir.glob("splits-*"):
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+
+
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+
+
+def exchange(a: Path, b: Path) -> bool:
+    """Swaps the paths ``a`` and ``b`` in one atomic step (Linux ``renameat2`` with ``RENAME_EXCHANGE``): a
+    reader sees one or the other, never neither. False where the system or file system cannot do it."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
 
 
 def create_database(path: Path) -> None:

@@ -258,3 +258,83 @@ def test_a_manifest_without_checksums_still_has_its_files_checked_for_presence(t
     assert verify_splits(folder) == []
     (folder / "test" / "samples.parquet").unlink()
     assert verify_splits(folder) == [f"{folder / 'test' / 'samples.parquet'} is missing"]
+
+
+UNREADABLE_MANIFEST = {
+    "manifest clobbered": lambda wh: (Warehouse(wh).current_splits() / "manifest.json").write_text("{"),
+    "split folders deleted": lambda wh: shutil.rmtree(wh / "splits"),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("unreadable", list(UNREADABLE_MANIFEST))
+def test_a_tampered_database_is_found_with_the_published_manifest_unreadable_and_rebuilt(
+        warehouse_copy, built_warehouse, sim_raw, code_root, unreadable):
+    """The copy of each manifest in manifests/ is the reference when splits/ cannot give one: the altered table
+    is damage, so the run rebuilds from the raw files instead of publishing the altered rows as correct."""
+    DAMAGE["table altered"][0](warehouse_copy)
+    UNREADABLE_MANIFEST[unreadable](warehouse_copy)
+    database, _ = published_damage(Warehouse(warehouse_copy))
+    assert any("other contents" in p for p in database), database
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    assert result.skipped == []
+    assert verify_warehouse(warehouse_copy).ok and _parquet(warehouse_copy) == _parquet(built_warehouse)
+    tables = Warehouse(warehouse_copy).splits_manifest()["checksums"]["tables"]
+    clean = Warehouse(built_warehouse).splits_manifest()["checksums"]["tables"]
+    assert tables["staging.trajectories"] == clean["staging.trajectories"]
+
+
+@pytest.mark.slow
+def test_a_database_with_no_manifest_of_its_version_left_is_rebuilt_not_trusted(warehouse_copy, sim_raw, code_root):
+    shutil.rmtree(warehouse_copy / "splits")
+    shutil.rmtree(warehouse_copy / "manifests")  # e.g. a warehouse published before the copies were kept
+    database, _ = published_damage(Warehouse(warehouse_copy))
+    assert database and "no manifest of that version is left" in database[0], database
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    assert result.skipped == [] and verify_warehouse(warehouse_copy).ok
+
+
+def _staged_copy(wh: Warehouse, marker: str) -> Path:
+    staged = wh.build_dir / f"splits-{wh.current_splits().name}"
+    shutil.copytree(wh.current_splits(), staged)
+    (staged / "marker").write_text(marker)
+    return staged
+
+
+def test_publishing_a_version_again_swaps_the_folders_and_leaves_nothing_behind(warehouse_copy):
+    wh = Warehouse(warehouse_copy)
+    version = wh.current_splits().name
+    wh.publish_splits(_staged_copy(wh, "new"), version)
+    assert (wh.current_splits() / "marker").read_text() == "new" and wh.current_splits().name == version
+    assert [p.name for p in wh.build_dir.iterdir() if not p.name.endswith(".lock")] == []
+    assert json.loads((wh.manifests_root / f"{version}.json").read_text())["data_version"] == version
+
+
+def test_without_an_atomic_exchange_a_failed_rename_puts_the_old_folder_back(warehouse_copy, monkeypatch):
+    wh = Warehouse(warehouse_copy)
+    version = wh.current_splits().name
+    staged = _staged_copy(wh, "new")
+    monkeypatch.setattr(schemas.warehouse, "exchange", lambda a, b: False)
+    real = schemas.warehouse.os.replace
+
+    def failing(src, dst):
+        if Path(src) == staged:
+            raise OSError(5, "Input/output error")
+        return real(src, dst)
+
+    monkeypatch.setattr(schemas.warehouse.os, "replace", failing)
+    with pytest.raises(OSError):
+        wh.publish_splits(staged, version)
+    monkeypatch.undo()
+    assert wh.current_splits().name == version and not (wh.current_splits() / "marker").exists()
+    assert verify_splits(wh.current_splits()) == []
+    assert not list(wh.build_dir.glob("*.replaced.*"))
+
+
+@pytest.mark.slow
+def test_split_folders_a_crashed_publish_left_in_build_are_swept(warehouse_copy, sim_raw, code_root):
+    wh = Warehouse(warehouse_copy)
+    left = wh.build_dir / f"splits-{wh.current_splits().name}.replaced.0123abcd"
+    shutil.copytree(wh.current_splits(), left)
+    run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    assert not left.exists()
