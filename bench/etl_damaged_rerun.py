@@ -26,6 +26,9 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipelines.synth import write_dataset  # noqa: E402 - after the checkout is on the path
 
 BUILD = r"""
 import sys
@@ -61,12 +64,18 @@ print(json.dumps({{"seconds": seconds, "skipped": len(result.skipped), "steps": 
 """
 
 
-def child(code: str) -> dict:
+def child(code: str, report: bool) -> dict:
+    """Runs ``code`` in a fresh interpreter; its last stdout line (JSON) when ``report``."""
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if proc.returncode != 0:
-        sys.exit(f"child failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+        sys.exit(f"child failed ({proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+    if not report:
+        return {}
     lines = proc.stdout.strip().splitlines()
-    return json.loads(lines[-1]) if lines and lines[-1].startswith("{") else {}
+    try:
+        return json.loads(lines[-1])
+    except (IndexError, ValueError):
+        sys.exit(f"child printed no JSON report:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
 
 
 def main() -> None:
@@ -79,18 +88,15 @@ def main() -> None:
     code, raw = str(args.code.resolve()), args.raw.resolve()
     if len(list(raw.glob("*.txt"))) != 6:
         print(f"simulating six 15-minute files into {raw} (not timed) ...", flush=True)
-        sys.path.insert(0, str(REPO))
-        from pipelines.synth import write_dataset
-
         write_dataset(raw, seed=0, minutes=15.0)
     work = Path(tempfile.mkdtemp(prefix="etl-damaged-", dir=REPO / "warehouse" if (REPO / "warehouse").is_dir() else None))
     try:
         wh = str(args.warehouse.resolve() if args.warehouse else work / "wh")
         if not (Path(wh) / "ngsim.duckdb").exists():
-            child(BUILD.format(code=code, raw=str(raw), wh=wh))
+            child(BUILD.format(code=code, raw=str(raw), wh=wh), report=False)
         print(f"code {code}, raw {raw} ({sum(p.stat().st_size for p in raw.glob('*.txt')) / 1e6:,.0f} MB)")
         for run in range(1, args.runs + 1):
-            out = child(RERUN.format(code=code, raw=str(raw), wh=wh))
+            out = child(RERUN.format(code=code, raw=str(raw), wh=wh), report=True)
             print(f"run {run}: re-run with one split file damaged {out['seconds']:.1f} s, {out['skipped']} of "
                   f"{out['steps']} steps skipped, ngsim.duckdb rewritten: {out['rewritten']}, verified after: "
                   f"{out['verified']}; load average {out['load_before']:.2f} before, {out['load_after']:.2f} after, "

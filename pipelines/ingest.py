@@ -33,7 +33,7 @@ from pandera.errors import SchemaError, SchemaErrors
 from pipelines.config import EtlConfig
 from pipelines.layouts import POLARS_TYPES, check_bounds, parse_lines, read_clean, read_lines
 from pipelines.rawfolder import (
-    HEAD_BYTES, IngestError, Layout, detect_layout, list_raw_files, raw_layouts, require_readable_file,
+    IngestError, Layout, detect_layout, layout_head, list_raw_files, raw_layouts, require_readable_file,
 )
 from pipelines.report import StageReport
 from pipelines.stages.common import connect, sql_text
@@ -339,7 +339,7 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
     sha = (_DIGESTS.get(before) if unchanged else None) or hashlib.sha256(data).hexdigest()
     if not data or data.isspace():  # isspace stops at the first byte that is not blank
         raise IngestError(f"{name}: the file is empty ({len(data)} bytes); expected NGSIM trajectory rows")
-    layout: Layout = detect_layout(name, data[:HEAD_BYTES])
+    layout: Layout = detect_layout(name, layout_head(data))
     fhwa_dataset = None if layout.name == "datagov-csv" else dataset_for_name(name)
     size = len(data)
     rows = read_clean(data, path, layout)

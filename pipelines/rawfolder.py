@@ -11,6 +11,7 @@ without the CLI.
 
 from __future__ import annotations
 
+import re
 import stat
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +19,11 @@ from pathlib import Path
 from schemas.headers import DATAGOV_HEADER, FHWA_HEADER, LAYOUTS
 
 HEAD_BYTES = 64 * 1024
-"""How much of a raw file its layout is told from (:func:`detect_layout` needs a few kB)."""
+"""How much of a raw file its layout is told from, counted from its first byte that is not blank
+(:func:`detect_layout` needs a few kB)."""
+HEAD_LINES = 50
+"""The lines that are not blank :func:`detect_layout` looks at."""
+_NOT_BLANK = re.compile(rb"\S")
 
 
 class IngestError(ValueError):
@@ -105,7 +110,9 @@ def detect_layout(name: str, head: bytes) -> Layout:
     if len(first_lines) > 1:
         first_lines = first_lines[:-1]  # the last piece may be cut mid-line or mid-character
     lines: list[tuple[int, str]] = []
-    for number, raw in enumerate(first_lines[:50], start=1):
+    for number, raw in enumerate(first_lines, start=1):
+        if len(lines) == HEAD_LINES:
+            break
         try:
             text = raw.decode("utf-8").strip()
         except UnicodeDecodeError as e:
@@ -139,18 +146,38 @@ def detect_layout(name: str, head: bytes) -> Layout:
     )
 
 
+def layout_head(data: bytes) -> bytes:
+    """The part of a raw file's content ``data`` that :func:`detect_layout` reads: up to :data:`HEAD_BYTES` past
+    its first byte that is not blank (a file may open with more blank lines than that)."""
+    first = _NOT_BLANK.search(data)
+    return data[: (first.start() if first else len(data)) + HEAD_BYTES]
+
+
+def read_head(path: Path) -> bytes:
+    """:func:`layout_head` of the file ``path``, read in pieces (not the whole file)."""
+    with open(path, "rb") as fh:
+        head = fh.read(HEAD_BYTES)
+        while head and _NOT_BLANK.search(head, len(head) - HEAD_BYTES if len(head) > HEAD_BYTES else 0) is None:
+            more = fh.read(HEAD_BYTES)  # blank lines only so far: read on to the first data
+            if not more:
+                break
+            head += more
+        head += fh.read(HEAD_BYTES)
+    return layout_head(head)
+
+
 def raw_layouts(files: list[Path]) -> dict[Path, Layout]:
-    """The layout of each raw file from its first :data:`HEAD_BYTES`; IngestError naming the first file that is
-    empty or in none of the known layouts (a folder of other files fails here, before anything starts)."""
+    """The layout of each raw file (:func:`read_head`, :func:`detect_layout`); IngestError naming the first file
+    that is unreadable, empty or in none of the known layouts (a folder of other files fails here, before
+    anything starts)."""
     layouts = {}
     for path in files:
         try:
-            with open(path, "rb") as fh:
-                head = fh.read(HEAD_BYTES)
+            head = read_head(path)
         except OSError as exc:
             raise IngestError(f"{path}: cannot be read ({exc.strerror or exc})") from None
         if not head.strip():
-            raise IngestError(f"{path.name}: the file is empty ({path.stat().st_size} bytes); expected NGSIM "
+            raise IngestError(f"{path.name}: the file is empty ({len(head):,} bytes, blank or none); expected NGSIM "
                               "trajectory rows")
         layouts[path] = detect_layout(path.name, head)
     return layouts

@@ -7,8 +7,9 @@ import pytest
 
 from pipelines.config import EtlConfig
 from pipelines.ingest import IngestError, parse_file
+from pipelines.rawfolder import raw_layouts
 from schemas.raw import FHWA_HEADER, RANGES
-from tests.ingest.helpers import download_name, sample_rows, write_datagov, write_fhwa_csv
+from tests.ingest.helpers import download_name, sample_rows, txt_line, write_datagov, write_fhwa_csv
 
 SPELLED = {c.lower(): c for c in FHWA_HEADER}
 
@@ -111,3 +112,18 @@ def test_many_bad_lines_are_counted_and_the_first_named(tmp_path):
     path = write_txt(tmp_path / download_name(5), rows)
     msg = _refused(path, "30 of 40 data lines", "line 11, column Lane_ID: 11", "more on 25 other lines")
     assert "line 16" not in msg
+
+
+def test_a_file_that_opens_with_more_blank_lines_than_the_head_is_recognised_and_parsed(tmp_path):
+    """The layout is told from the first 64 KiB after the blank lines that open a file, before any server starts
+    (raw_layouts) and in the parse: not 'empty'."""
+    rows = sample_rows(1)
+    path = tmp_path / download_name(1)
+    path.write_text("\n" * 100_000 + "".join(txt_line(r) + "\n" for r in rows))
+    assert raw_layouts([path])[path].name == "fhwa-txt"
+    parsed = parse_file(path, tmp_path / "work", EtlConfig())
+    assert parsed.layout == "fhwa-txt" and parsed.rows_loaded == len(rows)
+    blank = tmp_path / download_name(2)
+    blank.write_text(" \n" * 100_000)
+    with pytest.raises(IngestError, match=rf"{blank.name}: the file is empty \(200,000 bytes, blank or none\)"):
+        raw_layouts([blank])
