@@ -162,7 +162,8 @@ def main() -> None:
         for stage, rows, secs in etl["reports"]:
             print(f"    {stage:40s} {rows:>12,} {secs:>8.2f}")
         step_sum = sum(secs for stage, _, secs in etl["reports"] if not stage.startswith("ingest:"))
-        print(f"  sum of the non-ingest steps {step_sum:.1f} s (the ingest files' parse times overlap, one more file at a time than there are cores)")
+        print(f"  sum of the non-ingest steps {step_sum:.1f} s (the ingest files' parse times overlap: "
+              "one more file at a time than there are cores)")
         print(f"re-run with nothing changed: {rerun['seconds']:.1f} s, {len(rerun['skipped'])} of "
               f"{len(rerun['steps'])} steps skipped, ngsim.duckdb rewritten: {rerun['db_rewritten']}")
         print("  .mat sizes (MB): " + ", ".join(f"{k} {v:,.1f}" for k, v in sorted(mats.items())))
