@@ -396,6 +396,7 @@ class Simulation:
         self.hov = arr(lambda g: g.site.hov_lane or -1, np.int64)
         self.drop_y0 = np.array([x.drop_y[0] for x in ws])
         self.drop_y1 = np.array([x.drop_y[1] for x in ws])
+        self.any_drop = any(x.period.drop_ft for x in ws)
         self.rec_start = np.array([x.rec_start for x in ws], np.int64)
         self.exit_deadline = arr(lambda g: g.exit_deadline)
         self.lane_end = np.stack([x.g.lane_end for x in ws]).ravel()  # [w * MAX_LANES + lane]
@@ -465,10 +466,11 @@ class Simulation:
         v0 = np.where(lane == self.off[w], np.minimum(v0, V_OFF_RAMP), v0)
         T = S[F_T] * (1.0 + bw * (tfac - 1.0))
         # A capacity drop inside the section (US-101 p1's on-ramp merge): a longer time gap over its stretch,
-        # phased in and out over DROP_RAMP_M.
-        dfac = np.array([x.dfac[min(step, x.max_steps)] for x in self.worlds])[w]
-        dw = np.clip(np.minimum(y - self.drop_y0[w], self.drop_y1[w] - y) / DROP_RAMP_M, 0.0, 1.0)
-        T = T * (1.0 + dw * (dfac - 1.0))
+        # phased in and out over DROP_RAMP_M. Without one in the batch the factor is exactly 1: skipped.
+        if self.any_drop:
+            dfac = np.array([x.dfac[min(step, x.max_steps)] for x in self.worlds])[w]
+            dw = np.clip(np.minimum(y - self.drop_y0[w], self.drop_y1[w] - y) / DROP_RAMP_M, 0.0, 1.0)
+            T = T * (1.0 + dw * (dfac - 1.0))
         # I-80's lane 1 is an HOV lane: it carries 24.7 % of the entering vehicles (facts §2.2) at shorter gaps, and
         # only the vehicles that enter on it use it (F_HOV, see _lane_changes).
         T = np.where(lane == self.hov[w], T * HOV_TIME_GAP_FACTOR, T)

@@ -17,6 +17,8 @@ import polars as pl
 import pytest
 
 from pipelines.ingest import list_raw_files
+from pipelines.layouts import read_clean
+from pipelines.rawfolder import HEAD_BYTES, detect_layout
 from pipelines.synth import realism, writers
 from pipelines.synth.api import period_seed, simulate_periods
 from pipelines.synth.cli import SIDECAR, run_dataset
@@ -172,14 +174,11 @@ def test_measurement_error_statistics(frames):
 
 
 def _real_rows() -> pl.DataFrame:
-    raw = pl.read_csv(REAL_ROWS, infer_schema_length=0)
-    raw = raw.rename({c: c.lstrip("\ufeff") for c in raw.columns})
-
-    def num(col: str, dtype) -> pl.Expr:  # quoted numbers with thousands separators, e.g. "1,156"
-        return pl.col(col).str.replace_all(",", "").cast(pl.Float64).cast(dtype)
-
-    return raw.select(vehicle_id=num("Vehicle_ID", pl.Int64), frame_id=num("Frame_ID", pl.Int64),
-                      total_frames=num("Total_Frames", pl.Int64), v_acc=num("v_Acc", pl.Float64))
+    """The real slice typed by the ingest's own reader of the data.gov layout."""
+    data = REAL_ROWS.read_bytes()
+    rows = read_clean(data, REAL_ROWS, detect_layout(REAL_ROWS.name, data[:HEAD_BYTES]))
+    assert rows is not None, "the real slice no longer parses clean"
+    return rows
 
 
 def test_jerk_rows_hold_on_real_ngsim_rows():
