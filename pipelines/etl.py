@@ -268,6 +268,14 @@ def recorded_run(wh: Warehouse, keys: dict[str, str]) -> list[StepResult] | None
     return steps
 
 
+def damage_step(damaged_db: list[str], damaged_splits: list[str]) -> StepResult:
+    """The verification step's result for damage found in the published files, each finding printed as a
+    warning."""
+    damage = integrity.damage_report(damaged_db, damaged_splits)
+    print("\n".join(f"warning: {note}" for note in damage.notes))
+    return StepResult(integrity.VERIFY_STAGE, [damage], "")
+
+
 def finish_recorded(steps: list[StepResult], damaged_splits: list[str], wh: Warehouse, config: EtlConfig,
                     runner: Runner) -> EtlResult:
     """The run when the published ngsim.duckdb already holds every step with its current key: reported from
@@ -282,9 +290,7 @@ def finish_recorded(steps: list[StepResult], damaged_splits: list[str], wh: Ware
         return EtlResult(steps)
     result = EtlResult()
     if damaged_splits:
-        damage = integrity.damage_report([], damaged_splits)
-        print("\n".join(f"warning: {note}" for note in damage.notes))
-        result.steps.append(StepResult(integrity.VERIFY_STAGE, [damage], ""))
+        result.steps.append(damage_step([], damaged_splits))
     integrity.check_datasets(wh.db_path, wh, config.allow_partial)
     audit.enforce(reports, config.strict)
     result.steps += steps[:-1]
@@ -318,9 +324,7 @@ def run_sequence(raw_dir: Path, warehouse_dir: Path, config: EtlConfig, runner: 
                 entered = True
                 return finish_recorded(recorded, damaged_splits, wh, config, runner)
         if damaged_db or damaged_splits:
-            damage = integrity.damage_report(damaged_db, damaged_splits)
-            print("\n".join(f"warning: {note}" for note in damage.notes))
-            result.steps.append(StepResult(integrity.VERIFY_STAGE, [damage], ""))
+            result.steps.append(damage_step(damaged_db, damaged_splits))
         with wh.building(fresh=bool(damaged_db)) as db:  # a damaged ngsim.duckdb is rebuilt from the raw files
             entered = True
             result.steps.append(runner.ingest(files, db, config, keys[INGEST]))

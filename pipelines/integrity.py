@@ -133,10 +133,10 @@ def record_provenance(db_path: Path, raw_dir: Path) -> dict:
     return block
 
 
-def manifest_fields(con: duckdb.DuckDBPyConnection, staged: Path, tables: dict[str, dict] | None = None) -> dict:
+def manifest_fields(con: duckdb.DuckDBPyConnection, staged: Path, tables: dict[str, dict]) -> dict:
     """``checksums``, ``datasets`` and ``provenance`` of a split version being published: ``con`` is the
     build copy of ngsim.duckdb (its tables final), ``staged`` the split folder with every Parquet file
-    written; ``tables``: :func:`table_checksums` of ``con`` when the caller computed them already."""
+    written; ``tables``: :func:`table_checksums` of ``con`` (the caller computes them while the splits are written)."""
     have = {f"{s}.{t}" for s, t in con.execute(sql_text("queries/catalog_tables")).fetchall()}
     block = None
     if PROVENANCE_TABLE in have:
@@ -145,7 +145,6 @@ def manifest_fields(con: duckdb.DuckDBPyConnection, staged: Path, tables: dict[s
     if block is None:  # a sequence that did not record it: the files, with no sidecar to vouch for them
         files = con.execute(sql_text("queries/ingested_files")).fetchall()
         block = provenance(files, None)
-    tables = table_checksums(con) if tables is None else tables
     return {"checksums": {"files": file_checksums(staged), "tables": tables},
             "datasets": datasets_present(con), "provenance": block}
 
@@ -334,35 +333,43 @@ def published_damage(wh: Warehouse) -> tuple[list[str], list[str]]:
     return database, splits
 
 
-def database_reference(wh: Warehouse, manifest: dict | None) -> tuple[str | None, dict | None]:
+def database_reference(wh: Warehouse, manifest: dict) -> tuple[str | None, dict]:
     """(the interrupted publish's data version or None, the manifest whose table checksums ngsim.duckdb must match).
 
     The database is checked against the manifest of the version it records only when that is a well-formed
     version whose kept manifest has table checksums; a made-up or forgotten version (the ``meta`` schema itself is
-    not checksummed) is checked against the published manifest, so a tampered database is still damage. When the
-    published manifest cannot be read (a damaged ``splits/``, or none), the kept manifest of the version the
-    database records is the reference (``splits/<version>/manifest.json``, else the copy in ``manifests/``)."""
-    if manifest is None:
-        own = recorded_version(wh.db_path)
-        kept = version_manifest(wh, own) if own else None
-        return None, kept if kept is not None and isinstance(kept.get("checksums", {}).get("tables"), dict) else None
+    not checksummed) is checked against the published manifest, so a tampered database is still damage."""
     older = interrupted_publish(wh.db_path, manifest)
     if older:
-        previous = version_manifest(wh, older)
-        if previous is not None and isinstance(previous.get("checksums", {}).get("tables"), dict):
+        previous = _with_table_checksums(version_manifest(wh, older))
+        if previous is not None:
             return older, previous
     return None, manifest
 
 
 def database_damage(wh: Warehouse, manifest: dict | None) -> tuple[str | None, list[str]]:
-    """(the interrupted publish's data version or None, what is wrong with ngsim.duckdb). A database that
-    records a published data version of which no manifest with table checksums is left cannot be verified:
-    that is damage too (it is rebuilt from the raw files, never published from)."""
-    older, against = database_reference(wh, manifest)
-    if against is None and manifest is None and (own := recorded_version(wh.db_path)):
+    """(the interrupted publish's data version or None, what is wrong with ngsim.duckdb).
+
+    When the published manifest cannot be read (a damaged ``splits/``, or none), the kept manifest of the version
+    the database records is the reference (``splits/<version>/manifest.json``, else the copy in ``manifests/``).
+    A database that records a published data version of which no manifest with table checksums is left cannot be
+    verified: that is damage too (it is rebuilt from the raw files, never published from)."""
+    if manifest is not None:
+        older, against = database_reference(wh, manifest)
+        return older, database_problems(wh.db_path, against)
+    own = recorded_version(wh.db_path)
+    kept = _with_table_checksums(version_manifest(wh, own)) if own else None
+    if own and kept is None:
         return None, [f"{wh.db_path} records data version {own}, but no manifest of that version is left "
                       f"(splits/{own}/manifest.json, manifests/{own}.json) to check its tables against"]
-    return older, database_problems(wh.db_path, against)
+    return None, database_problems(wh.db_path, kept)
+
+
+def _with_table_checksums(manifest: dict | None) -> dict | None:
+    """``manifest`` when it holds table checksums to check ngsim.duckdb against, else None."""
+    if manifest is not None and isinstance(manifest.get("checksums", {}).get("tables"), dict):
+        return manifest
+    return None
 
 
 def recorded_version(db_path: Path) -> str | None:
