@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ast
 import hashlib
+from collections import Counter
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -22,14 +23,19 @@ PROJECT_PACKAGES = ("pipelines", "schemas")
 """Top-level packages whose modules version the data (trajmodel never runs in the ETL)."""
 SQL_DIR = REPO_ROOT / "sql"
 """The SQL files (a wheel installs a copy beside the packages: pyproject's force-include)."""
-SQL_LOADER = "sql_text"
-"""The name of the one loader of sql/ files (:func:`sql_text`), looked for by :func:`loaded_sql`."""
 
 
 def sql_text(name: str) -> str:
     """The text of ``sql/<name>.sql``: ``<schema>/<table>`` (the SELECT that makes the table, often a chain of
     CTEs, or its DDL) or ``queries/<name>`` (a named query): the one loader of every SQL file."""
     return (SQL_DIR / f"{name}.sql").read_text()
+
+
+SQL_LOADER = sql_text.__name__
+"""The name of the one loader of sql/ files (:func:`sql_text`), looked for by :func:`loaded_sql` (taken from the
+function, so that no string of this module spells it)."""
+LOADER_MODULE = ("pipelines", "versions.py")
+"""The loader's own module (its last two path parts): :func:`loaded_sql` has nothing to read there."""
 
 
 def module_file(module: str, root: Path = REPO_ROOT) -> Path | None:
@@ -69,8 +75,33 @@ class SqlNameError(ValueError):
     by that file; the message names the source file and line."""
 
 
-def _declared_names(tree: ast.Module) -> dict[str, tuple[str, ...]]:
-    """Module-level names bound to a tuple of string literals (``SQL = ("staging/trajectories",)``)."""
+def _bindings(tree: ast.Module) -> Counter[str]:
+    """How many times each name is bound anywhere in the module, in any scope: assignments (augmented and
+    annotated ones, ``for``, ``with ... as``, ``:=`` and comprehension targets, ``del``), parameters, ``def``
+    and ``class`` names, imports, ``except ... as``, ``global``/``nonlocal`` declarations and match patterns."""
+    bound: Counter[str] = Counter()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name) and isinstance(node.ctx, (ast.Store, ast.Del)):
+            bound[node.id] += 1
+        elif isinstance(node, ast.arg):
+            bound[node.arg] += 1
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            bound[node.name] += 1
+        elif isinstance(node, ast.alias):
+            bound[node.asname or node.name.split(".")[0]] += 1
+        elif isinstance(node, (ast.Global, ast.Nonlocal)):
+            bound.update(node.names)
+        elif isinstance(node, ast.ExceptHandler | ast.MatchAs | ast.MatchStar) and node.name:
+            bound[node.name] += 1
+        elif isinstance(node, ast.MatchMapping) and node.rest:
+            bound[node.rest] += 1
+    return bound
+
+
+def _declared_names(tree: ast.Module, bound: Counter[str]) -> dict[str, tuple[str, ...]]:
+    """Module-level names bound to a tuple of string literals (``SQL = ("staging/trajectories",)``) and bound
+    nowhere else in the module (no second assignment, ``+=``, ``global`` rebinding, parameter or local of that
+    name), so that every use of the name in the module is that tuple."""
     declared = {}
     for node in tree.body:
         if isinstance(node, ast.Assign) and len(node.targets) == 1:
@@ -79,15 +110,19 @@ def _declared_names(tree: ast.Module) -> dict[str, tuple[str, ...]]:
             target, value = node.target, node.value
         else:
             continue
-        if (isinstance(target, ast.Name) and isinstance(value, ast.Tuple)
+        if (isinstance(target, ast.Name) and bound[target.id] == 1 and isinstance(value, ast.Tuple)
                 and all(isinstance(e, ast.Constant) and isinstance(e.value, str) for e in value.elts)):
             declared[target.id] = tuple(e.value for e in value.elts)
     return declared
 
 
-def _loop_values(name: str, loops: list[ast.For], declared: dict[str, tuple[str, ...]]) -> tuple[str, ...] | None:
+def _loop_values(name: str, loops: list[ast.For], declared: dict[str, tuple[str, ...]],
+                 bound: Counter[str]) -> tuple[str, ...] | None:
     """The values the loop variable ``name`` takes in the innermost of ``loops`` (the ``for`` statements around
-    a call) that binds it: ``for name in DECLARED`` or ``for a, name in zip(A, DECLARED)``; None otherwise."""
+    a call) that binds it: ``for name in DECLARED`` or ``for a, name in zip(A, DECLARED)``, where that loop is
+    the only binding of ``name`` in the module (the body cannot reassign it); None otherwise."""
+    if bound[name] != 1:
+        return None
     for loop in reversed(loops):
         target, source = loop.target, loop.iter
         if isinstance(target, ast.Name) and target.id == name:
@@ -95,10 +130,17 @@ def _loop_values(name: str, loops: list[ast.For], declared: dict[str, tuple[str,
         if isinstance(target, ast.Tuple) and any(isinstance(e, ast.Name) and e.id == name for e in target.elts):
             at = next(i for i, e in enumerate(target.elts) if isinstance(e, ast.Name) and e.id == name)
             if (isinstance(source, ast.Call) and isinstance(source.func, ast.Name) and source.func.id == "zip"
-                    and len(source.args) == len(target.elts) and isinstance(source.args[at], ast.Name)):
+                    and bound["zip"] == 0 and len(source.args) == len(target.elts)
+                    and isinstance(source.args[at], ast.Name)):
                 return declared.get(source.args[at].id)
             return None
     return None
+
+
+def _docstrings(tree: ast.Module) -> set[int]:
+    """The ids of the string constants that are statements of their own (docstrings, bare strings)."""
+    return {id(node.value) for node in ast.walk(tree)
+            if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str)}
 
 
 def _called_name(func: ast.expr) -> str | None:
@@ -108,24 +150,38 @@ def _called_name(func: ast.expr) -> str | None:
 def loaded_sql(source: Path) -> set[str]:
     """The names of the SQL files ``source`` loads with ``sql_text(<name>)``. The name must be readable from
     the source: a string literal, ``DECLARED[<index>]`` of a module-level tuple of string literals, or the
-    variable of a ``for`` loop over such a tuple (also as one of ``zip``'s arguments). Anything else (a name
-    built at run time, the loader passed as a value or imported under another name) is a
-    :class:`SqlNameError` naming the file and line: the file it loads would version no step."""
+    variable of a ``for`` loop over such a tuple (also as one of ``zip``'s arguments), where the tuple and the
+    loop variable are each bound once in the whole module. Anything else is a :class:`SqlNameError` naming the
+    file and line, since the file it loads would version no step: a name built at run time, a loop variable or
+    tuple bound again (in the loop body, by ``+=``, by ``global`` in a function, by a parameter or local of the
+    same name), the loader passed as a value, imported or bound under another name, or named in a string
+    (``getattr(module, "sql_text")``)."""
+    if Path(source).parts[-2:] == LOADER_MODULE:
+        return set()  # the loader's own module, which loads no SQL file
     tree = ast.parse(source.read_text(), filename=str(source))
-    declared = _declared_names(tree)
+    bound = _bindings(tree)
+    declared = _declared_names(tree, bound)
+    docstrings = _docstrings(tree)
     names: set[str] = set()
 
     def fail(node: ast.AST, what: str) -> None:
         raise SqlNameError(
             f"{source}:{node.lineno}: {what}; {SQL_LOADER}() takes a string literal, DECLARED[i] of a module-level "
-            "tuple of string literals, or a for-loop variable over such a tuple, so that the step keys see the "
-            "SQL file it loads (pipelines.versions)")
+            "tuple of string literals, or a for-loop variable over such a tuple, each bound once in the module, "
+            "so that the step keys see the SQL file it loads (pipelines.versions)")
 
     def visit(node: ast.AST, loops: list[ast.For]) -> None:
         if isinstance(node, ast.ImportFrom):
             for alias in node.names:
                 if alias.name == SQL_LOADER and alias.asname not in (None, SQL_LOADER):
                     fail(node, f"{SQL_LOADER} imported as {alias.asname}")
+        if (isinstance(node, ast.Name) and node.id == SQL_LOADER and not isinstance(node.ctx, ast.Load)) or (
+                isinstance(node, ast.arg) and node.arg == SQL_LOADER) or (
+                isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and node.name == SQL_LOADER):
+            fail(node, f"the name {SQL_LOADER} bound to something other than the loader")
+        if (isinstance(node, ast.Constant) and isinstance(node.value, str) and SQL_LOADER in node.value
+                and id(node) not in docstrings):
+            fail(node, f"a string naming {SQL_LOADER} (the loader looked up by name)")
         if isinstance(node, ast.Call) and _called_name(node.func) == SQL_LOADER:
             if len(node.args) != 1 or node.keywords:
                 fail(node, f"{SQL_LOADER}() called with {len(node.args)} positional and {len(node.keywords)} "
@@ -137,7 +193,7 @@ def loaded_sql(source: Path) -> set[str]:
                   and isinstance(arg.slice, ast.Constant) and isinstance(arg.slice.value, int)
                   and -len(declared[arg.value.id]) <= arg.slice.value < len(declared[arg.value.id])):
                 names.add(declared[arg.value.id][arg.slice.value])
-            elif isinstance(arg, ast.Name) and (values := _loop_values(arg.id, loops, declared)) is not None:
+            elif isinstance(arg, ast.Name) and (values := _loop_values(arg.id, loops, declared, bound)) is not None:
                 names.update(values)
             else:
                 fail(node, f"{SQL_LOADER}({ast.unparse(arg)}): a file name the source does not spell out")

@@ -185,6 +185,21 @@ PLANTED = {
     "the loader passed as a value": ('NAMES = ("raw/rejects",)\n\n\ndef planted():\n    return [*map(sql_text, NAMES)]\n', 5),
     "the loader under another name": ("from pipelines.versions import sql_text as load\n", 1),
     "an index past the tuple": ('PLANTED = ("raw/rejects",)\n\n\ndef planted():\n    return sql_text(PLANTED[1])\n', 5),
+    # review item 6: each of these used to be read as loading raw/rejects alone
+    "a loop variable reassigned in the body": (
+        'PLANTED = ("raw/rejects",)\n\n\ndef planted():\n    for name in PLANTED:\n        name = "raw/" + name\n'
+        '        sql_text(name)\n', 7),
+    "a tuple rebound by global in a function": (
+        'PLANTED = ("raw/rejects",)\n\n\ndef rebind():\n    global PLANTED\n    PLANTED = ("raw/trajectories",)\n\n\n'
+        'def planted():\n    return sql_text(PLANTED[0])\n', 10),
+    "a tuple extended by +=": (
+        'PLANTED = ("raw/rejects",)\nPLANTED += ("raw/trajectories",)\n\n\ndef planted():\n    for name in PLANTED:\n'
+        '        sql_text(name)\n', 7),
+    "a parameter shadowing the tuple": (
+        'PLANTED = ("raw/rejects",)\n\n\ndef planted(PLANTED):\n    return sql_text(PLANTED[0])\n', 5),
+    "the loader looked up by its name": (
+        'import pipelines.versions\n\n\ndef planted():\n    return getattr(pipelines.versions, "sql_text")("raw/rejects")\n', 5),
+    "the loader's name rebound": ('def sql_text(name):\n    return name\n', 1),
 }
 
 
