@@ -37,7 +37,7 @@ from pipelines.ingest import (
     raw_file_sha256,
 )
 from pipelines.memory import tune_process_memory
-from pipelines.publish import PUBLISH_SQL, publish_outputs
+from pipelines.publish import PUBLISH_SQL, publish_outputs, repair_outputs
 from pipelines.rawfolder import IngestError, list_raw_files, require_readable_file
 from pipelines.report import StageReport
 from pipelines.stages import STAGES, Stage
@@ -184,9 +184,16 @@ def stage_step(stage: Stage, db_path: Path, config: EtlConfig, key: str) -> Step
 def republish_step(warehouse_dir: Path, config: EtlConfig, key: str) -> StepResult:
     """The Parquet splits written again from the published ngsim.duckdb, opened read-only, whose record of the
     publish step already holds ``key`` (its tables, view and comments are final): the database is not copied,
-    rewritten or renamed; ``splits/<data version>/`` is replaced whole."""
+    rewritten or renamed; ``splits/<data version>/`` is replaced whole. When only some of its Parquet files are
+    damaged and its manifest is intact (:func:`pipelines.integrity.split_repair`), only those are written again
+    and the manifest is kept; else (or when one written again is not the recorded file) every file is written
+    and the manifest is new."""
     wh = Warehouse(warehouse_dir)
-    reports = publish_outputs(wh.db_path, wh, config, key[:DATA_VERSION_CHARS], read_only=True)
+    version = key[:DATA_VERSION_CHARS]
+    repair = integrity.split_repair(wh, version)
+    reports = repair_outputs(wh.db_path, wh, version, *repair) if repair is not None else None
+    if reports is None:
+        reports = publish_outputs(wh.db_path, wh, config, version, read_only=True)
     return StepResult(PUBLISH, reports, key)
 
 

@@ -35,7 +35,7 @@ from pipelines.layouts import IngestError
 from pipelines.report import StageReport
 from pipelines.stages.common import connect, sql_text, table_exists
 from schemas.raw import DATASETS
-from schemas.warehouse import SPLITS, Warehouse, WarehouseError
+from schemas.warehouse import SPLIT_FILES, SPLITS, Warehouse, WarehouseError
 
 SIDECAR = ".ngsim-synth.json"
 """Written by `ngsim synth` into the raw folder: generator, version, seed, minutes, format, noise, files."""
@@ -87,10 +87,14 @@ def table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, dict]:
     return out
 
 
+def file_checksum(path: Path) -> dict:
+    """``{"sha256", "bytes"}`` of one file, as the manifest records each Parquet file."""
+    return {"sha256": file_sha256(path), "bytes": path.stat().st_size}
+
+
 def file_checksums(folder: Path) -> dict[str, dict]:
     """``{"<relative path>": {"sha256", "bytes"}}`` of every Parquet file under a split folder."""
-    return {str(p.relative_to(folder)): {"sha256": file_sha256(p), "bytes": p.stat().st_size}
-            for p in sorted(folder.rglob("*.parquet"))}
+    return {str(p.relative_to(folder)): file_checksum(p) for p in sorted(folder.rglob("*.parquet"))}
 
 
 def datasets_present(con: duckdb.DuckDBPyConnection) -> list[dict]:
@@ -182,24 +186,52 @@ def verify_splits(folder: Path, manifest: dict | None = None) -> list[str]:
         return [f"{folder / split / name} is missing" for split in SPLITS
                 for name in ("samples.parquet", "tracks.parquet", "vehicles.parquet")
                 if not (folder / split / name).is_file()]
-    problems = []
-    for rel, want in sorted(expected.items()):
-        path = folder / rel
-        try:
-            st = path.lstat()
-        except OSError:
-            problems.append(f"{path} is missing")
-            continue
-        if not stat.S_ISREG(st.st_mode):
-            problems.append(f"{path} is not a regular file")
-        elif st.st_size != want.get("bytes"):
-            problems.append(f"{path} has {st.st_size:,} bytes, the manifest says {want.get('bytes'):,}")
-        elif file_sha256(path) != want.get("sha256"):
-            problems.append(f"{path}: its sha256 differs from the manifest's (the file was changed)")
+    problems = [why for rel, want in sorted(expected.items()) if (why := file_problem(folder / rel, want))]
     for path in sorted(folder.rglob("*.parquet")):
         if str(path.relative_to(folder)) not in expected:
             problems.append(f"{path} is not in the manifest")
     return problems
+
+
+def file_problem(path: Path, want: dict) -> str | None:
+    """What is wrong with one published file against its manifest entry ``want`` (``{"sha256", "bytes"}``);
+    None when it matches."""
+    try:
+        st = path.lstat()
+    except OSError:
+        return f"{path} is missing"
+    if not stat.S_ISREG(st.st_mode):
+        return f"{path} is not a regular file"
+    if st.st_size != want.get("bytes"):
+        return f"{path} has {st.st_size:,} bytes, the manifest says {want.get('bytes'):,}"
+    if file_sha256(path) != want.get("sha256"):
+        return f"{path}: its sha256 differs from the manifest's (the file was changed)"
+    return None
+
+
+def split_repair(wh: Warehouse, version: str) -> tuple[bytes, set[str]] | None:
+    """(the manifest's bytes, the files of :data:`schemas.warehouse.SPLIT_FILES` to write again) when the only
+    damage of split version ``version`` is in its Parquet files: ``splits/CURRENT`` names it, and its
+    ``manifest.json`` is byte for byte the copy kept in ``manifests/`` and lists the nine files with checksums.
+    None when the version must be published whole (a damaged pointer or manifest, another version published)."""
+    try:
+        folder = wh.current_splits()
+        manifest_bytes = (folder / "manifest.json").read_bytes()
+        kept = (wh.manifests_root / f"{version}.json").read_bytes()
+    except (WarehouseError, OSError):
+        return None
+    if folder.name != version or manifest_bytes != kept:
+        return None
+    try:
+        manifest = json.loads(manifest_bytes)
+    except ValueError:
+        return None
+    files = (manifest.get("checksums") or {}).get("files") if isinstance(manifest, dict) else None
+    if (manifest.get("data_version") != version or not isinstance(files, dict) or set(files) != set(SPLIT_FILES)
+            or not all(isinstance(want, dict) for want in files.values())
+            or not all(isinstance(manifest.get("splits", {}).get(s), dict) for s in SPLITS)):
+        return None
+    return manifest_bytes, {rel for rel, want in files.items() if file_problem(folder / rel, want)}
 
 
 def database_problems(db_path: Path, manifest: dict | None) -> list[str]:

@@ -10,6 +10,7 @@ Parquet content is deterministic (explicit sort orders); only ``manifest.json``'
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from concurrent.futures import Future, ThreadPoolExecutor
 from datetime import datetime, timezone
@@ -22,13 +23,13 @@ import pyarrow.parquet as pq
 
 from pipelines.comments import write_comments
 from pipelines.config import EtlConfig
-from pipelines.integrity import manifest_fields, table_checksums
+from pipelines.integrity import file_checksum, manifest_fields, table_checksums
 from pipelines.report import StageReport
 from pipelines.stages.common import StageError, Timer, connect, read_in_order, require_table, sql_text, validate
 from schemas.splits import (
     SAMPLE_COLUMNS, TRACK_COLUMNS, VEHICLE_COLUMNS, SplitSamples, SplitTrack, SplitVehicle, vehicles_in_one_split,
 )
-from schemas.warehouse import SPLITS, Warehouse
+from schemas.warehouse import SPLIT_FILES, SPLITS, Warehouse
 
 PUBLISH_SQL = ("splits/tracks",)
 """The SQL the publisher runs: the splits.tracks view left for SQL inspection."""
@@ -95,17 +96,22 @@ READERS = 2
 """Datasets read and validated at once, each on a thread with its own DuckDB cursor."""
 
 
-def _read_dataset(con: duckdb.DuckDBPyConnection, dataset: int,
-                  vehicles: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """(samples, tracks) of one dataset, validated. Every check of these schemas is per row, per vehicle or
-    per dataset: a dataset at a time is the whole check, and the split files are row subsets of what was
-    checked."""
+def _read_dataset(con: duckdb.DuckDBPyConnection, dataset: int, vehicles: pl.DataFrame, samples: bool = True,
+                  tracks: bool = True, check: bool = True) -> tuple[pl.DataFrame | None, pl.DataFrame | None]:
+    """(samples, tracks) of one dataset (each None when not asked for), validated when ``check``. Every check of
+    these schemas is per row, per vehicle or per dataset: a dataset at a time is the whole check, and the split
+    files are row subsets of what was checked."""
+    in_dataset = rows = None
     cursor = con.cursor()
     try:
-        in_dataset = _samples_of(cursor, dataset)
-        validate(SplitSamples, in_dataset, f"splits.samples (dataset {dataset})")
-        rows = _tracks_of(cursor, dataset, vehicles.filter(pl.col("dataset_id") == dataset))
-        validate(SplitTrack, rows.select(list(TRACK_COLUMNS)), f"tracks of dataset {dataset}")
+        if samples:
+            in_dataset = _samples_of(cursor, dataset)
+            if check:
+                validate(SplitSamples, in_dataset, f"splits.samples (dataset {dataset})")
+        if tracks:
+            rows = _tracks_of(cursor, dataset, vehicles.filter(pl.col("dataset_id") == dataset))
+            if check:
+                validate(SplitTrack, rows.select(list(TRACK_COLUMNS)), f"tracks of dataset {dataset}")
     finally:
         cursor.close()
     return in_dataset, rows
@@ -164,68 +170,107 @@ def _vehicle_offsets(tracks: pl.DataFrame) -> pl.DataFrame:
 ROW_GROUP_ROWS = 1 << 20
 
 
+def _write_split_files(con: duckdb.DuckDBPyConnection, staged: Path, wanted: set[str], check: bool,
+                       ) -> tuple[dict[str, _SplitFile | None], dict[str, _SplitFile | None], dict[str, pl.DataFrame]]:
+    """Writes the files ``wanted`` (of :data:`schemas.warehouse.SPLIT_FILES`) into ``staged``, one dataset at a time: its samples
+    and tracks are read (only those a wanted file needs), validated when ``check``, and appended to the splits'
+    files, so the memory held is one dataset's rows and nothing is read back. Returns the samples and tracks
+    files by split (None where not wanted) and each split's vehicles table (empty where no tracks were read)."""
+    want_samples = any(f"{s}/samples.parquet" in wanted for s in SPLITS)
+    want_tracks = any(f"{s}/{n}" in wanted for s in SPLITS for n in ("tracks.parquet", "vehicles.parquet"))
+    files: list[_SplitFile] = []
+    # one writer thread per split: a split's files are written in dataset order, the splits side by side
+    writers = {split: ThreadPoolExecutor(max_workers=1) for split in SPLITS}
+
+    def open_file(split: str, name: str, columns: dict[str, str]) -> _SplitFile | None:
+        if f"{split}/{name}" not in wanted:
+            return None
+        files.append(_SplitFile(staged / split / name, columns, writers[split]))  # registered as it opens,
+        return files[-1]  # so that an error closes those open
+
+    try:
+        for split in SPLITS:
+            (staged / split).mkdir(exist_ok=True)
+        samples = {split: open_file(split, "samples.parquet", SAMPLE_COLUMNS) for split in SPLITS}
+        tracks = {split: open_file(split, "tracks.parquet", TRACK_COLUMNS) for split in SPLITS}
+        offsets: dict[str, list[pl.DataFrame]] = {s: [] for s in SPLITS}
+        all_vehicles = con.sql(sql_text("queries/publish_vehicle_splits")).pl()
+        datasets = sorted(all_vehicles["dataset_id"].unique().to_list()) if want_samples or want_tracks else []
+
+        def read(dataset: int) -> Future:
+            return readers.submit(_read_dataset, con, dataset, all_vehicles, want_samples, want_tracks, check)
+
+        with ThreadPoolExecutor(max_workers=READERS) as readers:
+            ahead = {i: read(d) for i, d in enumerate(datasets[:READERS])}
+            for i, dataset in enumerate(datasets):
+                in_dataset, rows = ahead.pop(i).result()
+                if i + READERS < len(datasets):
+                    ahead[i + READERS] = read(datasets[i + READERS])
+                for split in SPLITS:
+                    if samples[split] is not None:
+                        samples[split].append(in_dataset.filter(pl.col("split") == split), dataset)
+                    if rows is not None:
+                        part = rows.filter(pl.col("split") == split)
+                        if tracks[split] is not None:
+                            tracks[split].append(part, dataset)
+                        offsets[split].append(_vehicle_offsets(part))
+                del in_dataset, rows
+        for f in files:
+            f.close()
+        files = []
+    except BaseException:
+        for f in files:
+            try:
+                f.close()
+            except Exception:  # noqa: BLE001 - the first error is the one raised
+                pass
+        raise
+    finally:
+        for writer in writers.values():
+            writer.shutdown(wait=True)
+    vehicles = {split: _vehicle_offsets_chain(offsets[split]) for split in SPLITS}
+    for split in SPLITS:
+        if f"{split}/vehicles.parquet" in wanted:
+            path = staged / split / "vehicles.parquet"
+            if check:
+                validate(SplitVehicle, vehicles[split], str(path))
+            vehicles[split].write_parquet(path, compression="zstd")
+    return samples, tracks, vehicles
+
+
+def _staged_folder(warehouse: Warehouse, version: str) -> Path:
+    """An empty ``.build/splits-<version>`` to write a split version into."""
+    staged = warehouse.build_dir / f"splits-{version}"
+    if staged.exists():
+        shutil.rmtree(staged)
+    staged.mkdir(parents=True)
+    return staged
+
+
 def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, version: str,
                     read_only: bool = False) -> list[StageReport]:
     """Writes, validates and publishes ``splits/<version>/`` (``version``: the data version); also leaves splits.tracks (a view) in the
     DuckDB file for SQL inspection. Returns its report (samples, track rows and vehicles per split).
     ``read_only``: ``db_path`` is the published file, opened read-only, which has the view and the comments
-    already (only the splits are written again, :func:`pipelines.etl.republish_step`).
-
-    One dataset at a time: its samples and tracks are read, validated and appended to the three splits'
-    files, so the memory held is one dataset's rows and nothing is read back."""
+    already (only the splits are written again, :func:`pipelines.etl.republish_step`)."""
     timer = Timer()
     with connect(db_path, read_only=read_only) as con:
         for table in ("splits.samples", "splits.sample_rows", "splits.vehicles", "staging.trajectories",
                       "features.maneuvers", "features.neighbour_grid"):
             require_table(con, table, "publish")
-        staged = warehouse.build_dir / f"splits-{version}"
-        if staged.exists():
-            shutil.rmtree(staged)
-        staged.mkdir(parents=True)
-        files: list[_SplitFile] = []
-        # one writer thread per split: a split's files are written in dataset order, the splits side by side
-        writers = {split: ThreadPoolExecutor(max_workers=1) for split in SPLITS}
+        staged = _staged_folder(warehouse, version)
         # the tables are final: their content hashes for the manifest are computed while the splits are written
         hasher = ThreadPoolExecutor(max_workers=1)
         table_hashes = hasher.submit(_table_checksums, con)
         try:
-            for split in SPLITS:
-                (staged / split).mkdir()
-            samples: dict[str, _SplitFile] = {}
-            tracks: dict[str, _SplitFile] = {}
-            for split in SPLITS:  # each writer registered as it opens, so that an error closes those open
-                samples[split] = _SplitFile(staged / split / "samples.parquet", SAMPLE_COLUMNS, writers[split])
-                files.append(samples[split])
-                tracks[split] = _SplitFile(staged / split / "tracks.parquet", TRACK_COLUMNS, writers[split])
-                files.append(tracks[split])
-            offsets: dict[str, list[pl.DataFrame]] = {s: [] for s in SPLITS}
-            all_vehicles = con.sql(sql_text("queries/publish_vehicle_splits")).pl()
-            datasets = sorted(all_vehicles["dataset_id"].unique().to_list())
-            with ThreadPoolExecutor(max_workers=READERS) as readers:
-                ahead = {i: readers.submit(_read_dataset, con, d, all_vehicles)
-                         for i, d in enumerate(datasets[:READERS])}
-                for i, dataset in enumerate(datasets):
-                    in_dataset, rows = ahead.pop(i).result()
-                    if i + READERS < len(datasets):
-                        ahead[i + READERS] = readers.submit(_read_dataset, con, datasets[i + READERS], all_vehicles)
-                    for split in SPLITS:
-                        samples[split].append(in_dataset.filter(pl.col("split") == split), dataset)
-                        part = rows.filter(pl.col("split") == split)
-                        tracks[split].append(part, dataset)
-                        offsets[split].append(_vehicle_offsets(part))
-                    del in_dataset, rows
-            for f in files:
-                f.close()
-            files = []
+            samples, tracks, split_vehicles = _write_split_files(con, staged, set(SPLIT_FILES), check=True)
             manifest = {"data_version": version, "created_utc": datetime.now(timezone.utc).isoformat(),
                         "protocol": config.protocol, "splits": {}}
             vehicle_keys: dict[str, pl.DataFrame] = {}
             notes: dict[str, int] = {}
             for split in SPLITS:
                 folder = staged / split
-                vehicles = _vehicle_offsets_chain(offsets[split])
-                validate(SplitVehicle, vehicles, f"{folder}/vehicles.parquet")
-                vehicles.write_parquet(folder / "vehicles.parquet", compression="zstd")
+                vehicles = split_vehicles[split]
                 _check_samples_have_tracks(con, folder)
                 vehicle_keys[split] = vehicles.select("dataset_id", "vehicle_id")
                 in_db = con.execute(sql_text("queries/publish_split_samples"), {"split": split}).fetchall()[0][0]
@@ -246,16 +291,9 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
             manifest.update(manifest_fields(con, staged, table_hashes.result()))  # checksums, datasets, provenance
             (staged / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         except BaseException:
-            for f in files:
-                try:
-                    f.close()
-                except Exception:  # noqa: BLE001 - the first error is the one raised
-                    pass
             shutil.rmtree(staged, ignore_errors=True)
             raise
         finally:
-            for writer in writers.values():
-                writer.shutdown(wait=True)
             hasher.shutdown(wait=True)
         if not read_only:  # in one transaction: one commit, not one per COMMENT (0.06 s for 201, not 0.8-0.9)
             con.execute("begin transaction")
@@ -269,6 +307,54 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
     warehouse.publish_splits(staged, version)
     written = sum(f.rows for f in samples.values())
     return [StageReport("publish splits", f"splits/{version}", written, written, {}, notes, timer.seconds)]
+
+
+def repair_outputs(db_path: Path, warehouse: Warehouse, version: str, manifest_bytes: bytes,
+                   damaged: set[str]) -> list[StageReport] | None:
+    """Writes again only the ``damaged`` files of ``splits/<version>/`` from the published ``db_path`` (opened
+    read-only), whose manifest ``manifest_bytes`` stays as it is: the version is built in ``.build/`` from the
+    files written again and hard links to the sound ones, and swapped in whole
+    (:meth:`schemas.warehouse.Warehouse.publish_splits`). A file written again must have the sha256 and size that
+    the manifest records for it: it is then byte for byte the file that was validated when the version was first
+    published, so it is not validated again. None (nothing published) when one differs: the caller publishes the
+    version whole, with a new manifest."""
+    timer = Timer()
+    manifest = json.loads(manifest_bytes)
+    expected = manifest["checksums"]["files"]
+    published = warehouse.splits_root / version
+    staged = _staged_folder(warehouse, version)
+    try:
+        if damaged:
+            with connect(db_path, read_only=True) as con:
+                _write_split_files(con, staged, damaged, check=False)
+        for rel in sorted(damaged):
+            if file_checksum(staged / rel) != expected[rel]:
+                shutil.rmtree(staged, ignore_errors=True)
+                return None
+        for rel in sorted(set(expected) - damaged):
+            link_or_copy(published / rel, staged / rel)
+        (staged / "manifest.json").write_bytes(manifest_bytes)
+    except BaseException:
+        shutil.rmtree(staged, ignore_errors=True)
+        raise
+    warehouse.publish_splits(staged, version)
+    notes = {f"written again: {rel}": 1 for rel in sorted(damaged)}
+    notes[f"kept as published: {len(expected) - len(damaged)} of {len(expected)} files"] = 1
+    for split in SPLITS:
+        counts = manifest["splits"][split]
+        notes.update({f"{split} samples": counts["samples"], f"{split} track rows": counts["track_rows"],
+                      f"{split} vehicles": counts["vehicles"]})
+    total = sum(manifest["splits"][split]["samples"] for split in SPLITS)
+    return [StageReport("publish splits", f"splits/{version}", total, total, {}, notes, timer.seconds)]
+
+
+def link_or_copy(source: Path, target: Path) -> None:
+    """``target`` as a hard link to ``source`` (published files are never written in place, so the two names can
+    share one file), or a copy where the file system has no hard links."""
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copyfile(source, target)
 
 
 def _table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, dict]:

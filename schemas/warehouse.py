@@ -38,6 +38,9 @@ import duckdb
 # duckdb-cli on PyPI (1.5.x) reads storage up to v1.4.0; files created with it stay readable there.
 STORAGE_VERSION = "v1.4.0"
 SPLITS = ("train", "val", "test")
+SPLIT_FILES = tuple(f"{split}/{name}" for split in SPLITS
+                    for name in ("samples.parquet", "tracks.parquet", "vehicles.parquet"))
+"""Every Parquet file of a split version (``splits/<version>/``), as its manifest's checksums name them."""
 
 
 class WarehouseError(RuntimeError):

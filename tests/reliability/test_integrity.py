@@ -12,12 +12,13 @@ import duckdb
 import pytest
 import typer
 
+import pipelines.publish
 import schemas.warehouse
 from pipelines.audit import SuspiciousData
 from pipelines.config import EtlConfig
 from pipelines.etl import run_sequence
 from pipelines.integrity import (
-    SIDECAR, VERIFY_STAGE, DatasetsMissing, check_command, provenance, published_damage, read_sidecar,
+    PUBLISH, SIDECAR, VERIFY_STAGE, DatasetsMissing, check_command, provenance, published_damage, read_sidecar,
     file_sha256, verify_splits, verify_warehouse,
 )
 from schemas.raw import DATASETS
@@ -338,3 +339,50 @@ def test_split_folders_a_crashed_publish_left_in_build_are_swept(warehouse_copy,
     shutil.copytree(wh.current_splits(), left)
     run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
     assert not left.exists()
+
+
+def _inodes(folder):
+    files = json.loads((folder / "manifest.json").read_bytes())["checksums"]["files"]
+    assert len(files) == 9
+    return {rel: (folder / rel).stat().st_ino for rel in files}
+
+
+@pytest.mark.slow
+def test_a_rerun_whose_only_damage_is_one_split_file_writes_that_file_alone(warehouse_copy, sim_raw, code_root):
+    """One flipped byte in train/tracks.parquet and a stray file: the re-run writes that one file again (the
+    recorded bytes), keeps the other eight files (same inodes) and the manifest (same bytes), and drops the
+    stray file; before, every file and the manifest were written again."""
+    wh = Warehouse(warehouse_copy)
+    folder = wh.current_splits()
+    manifest = (folder / "manifest.json").read_bytes()
+    before = _inodes(folder)
+    _flip_byte(folder / "train" / "tracks.parquet", 200)
+    (folder / "val" / "stray.parquet").write_bytes(b"PAR1")
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    folder = wh.current_splits()
+    after = _inodes(folder)
+    assert after["train/tracks.parquet"] != before["train/tracks.parquet"]
+    assert {k: v for k, v in after.items() if k != "train/tracks.parquet"} == {
+        k: v for k, v in before.items() if k != "train/tracks.parquet"}
+    assert (folder / "manifest.json").read_bytes() == manifest
+    assert not (folder / "val" / "stray.parquet").exists()
+    assert verify_warehouse(warehouse_copy).ok
+    publish = [r for r in result.reports if r.stage == PUBLISH]
+    assert "written again: train/tracks.parquet" in publish[0].notes, publish
+    assert [p.name for p in wh.build_dir.iterdir() if not p.name.endswith(".lock")] == []
+
+
+@pytest.mark.slow
+def test_a_file_written_again_that_is_not_the_recorded_one_has_the_version_published_whole(
+        warehouse_copy, built_warehouse, sim_raw, code_root, monkeypatch):
+    """When the file written again differs from the manifest's checksum (here: other row groups), nothing of
+    that repair is published: every file is written again under a new manifest, and the warehouse verifies."""
+    wh = Warehouse(warehouse_copy)
+    created = wh.splits_manifest()["created_utc"]
+    (wh.current_splits() / "test" / "samples.parquet").unlink()
+    monkeypatch.setattr(pipelines.publish, "ROW_GROUP_ROWS", 64)
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    publish = [r for r in result.reports if r.stage == PUBLISH][0]
+    assert not any(note.startswith("written again") for note in publish.notes)
+    assert wh.splits_manifest()["created_utc"] != created
+    assert verify_warehouse(warehouse_copy).ok
