@@ -23,7 +23,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from datetime import UTC, datetime, timedelta, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import duckdb
@@ -33,11 +33,13 @@ from pandera.errors import SchemaError, SchemaErrors
 from pipelines.config import EtlConfig
 from pipelines.layouts import POLARS_TYPES, check_bounds, parse_lines, read_clean, read_lines
 from pipelines.rawfolder import (
-    IngestError, Layout, detect_layout, layout_head, list_raw_files, raw_layouts, require_readable_file,
+    IngestError, Layout, dataset_for_name, detect_layout, layout_head, list_raw_files, raw_layouts,
+    require_readable_file,
 )
 from pipelines.report import StageReport
 from pipelines.stages.common import connect, sql_text
 from pipelines.versions import code_files, code_hash
+from schemas.headers import MAX_START_DISTANCE_MS, NOMINAL_START, NOMINAL_START_MS, PDT as _PDT
 from schemas.raw import (
     DATASETS,
     FREEWAY_LOCATIONS,
@@ -70,22 +72,9 @@ logged by other parser code is parsed again."""
 
 CHUNK_LINES = 1_000_000  # lines typed at a time: bounds the memory of the text fields of a big combined CSV
 
-_PDT = timezone(timedelta(hours=-7))
-NOMINAL_START: dict[int, datetime] = {
-    1: datetime(2005, 6, 15, 7, 50, tzinfo=_PDT),
-    2: datetime(2005, 6, 15, 8, 5, tzinfo=_PDT),
-    3: datetime(2005, 6, 15, 8, 20, tzinfo=_PDT),
-    4: datetime(2005, 4, 13, 16, 0, tzinfo=_PDT),
-    5: datetime(2005, 4, 13, 17, 0, tzinfo=_PDT),
-    6: datetime(2005, 4, 13, 17, 15, tzinfo=_PDT),
-}
-"""Nominal start of each dataset's 15 minutes (data.transportation.gov file names; PDT = UTC-7)."""
-NOMINAL_START_MS = {k: int(v.timestamp() * 1000) for k, v in NOMINAL_START.items()}
 PERIOD_GAP_MS = 60_000
 """Global_Time - 100*Frame_ID is constant within a period (SOURCES.md); offsets further apart than this
 belong to different periods."""
-MAX_START_DISTANCE_MS = 10 * 60_000
-"""A period of the combined CSV must start within this of a nominal start (the real ones start 20-70 s off)."""
 
 
 @dataclass(frozen=True)
@@ -177,19 +166,6 @@ def prefetch_raw_digests(files: list[Path]) -> None:
 def forget_raw_digests() -> None:
     """Starts a run with no remembered digests (pipelines.etl.run_sequence)."""
     _DIGESTS.clear()
-
-
-def dataset_for_name(name: str) -> int:
-    """The dataset id of an FHWA file from its download name (the .txt name, or the same stem as .csv)."""
-    stem = name.rsplit(".", 1)[0] if "." in name else name
-    for ds, (_, _, download) in DATASETS.items():
-        if stem == download.rsplit(".", 1)[0]:
-            return ds
-    names = ", ".join(d for _, _, d in DATASETS.values())
-    raise IngestError(
-        f"{name}: an FHWA-layout file must carry its download name to tell which period it holds; "
-        f"expected one of {names} (or the same names ending in .csv)"
-    )
 
 
 def _dataset_owners(owners: dict[int, list[str]]) -> None:

@@ -6,7 +6,9 @@ pipeline (:mod:`pipelines.cli`): a missing, empty or unreadable raw folder, and 
 layouts (:data:`schemas.headers.LAYOUTS`, told from its first bytes by :func:`detect_layout`), are told at once.
 The folder is listed once per run, and that listing is what the step keys hash and what the ingest plans
 (:mod:`pipelines.etl`); the ingest checks the layouts again (:func:`raw_layouts`) when a deployment run starts
-without the CLI.
+without the CLI. An FHWA-layout file must carry the download name of the period it holds: a name that is none
+of the six, and a file whose first rows are recorded at another period's start (the US-101 07:50 file under an
+I-80 name, two periods' files swapped), are told here too.
 """
 
 from __future__ import annotations
@@ -14,9 +16,13 @@ from __future__ import annotations
 import re
 import stat
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 
-from schemas.headers import DATAGOV_HEADER, FHWA_HEADER, LAYOUTS
+
+from schemas.headers import (
+    DATAGOV_HEADER, DATASETS, FHWA_HEADER, LAYOUTS, MAX_START_DISTANCE_MS, NOMINAL_START, NOMINAL_START_MS, PDT,
+)
 
 HEAD_BYTES = 64 * 1024
 """How much of a raw file its layout is told from, counted from its first byte that is not blank
@@ -166,10 +172,88 @@ def read_head(path: Path) -> bytes:
     return layout_head(head)
 
 
+def dataset_for_name(name: str) -> int:
+    """The dataset id of an FHWA file from its download name (the .txt name, or the same stem as .csv)."""
+    stem = name.rsplit(".", 1)[0] if "." in name else name
+    for ds, (_, _, download) in DATASETS.items():
+        if stem == download.rsplit(".", 1)[0]:
+            return ds
+    names = ", ".join(d for _, _, d in DATASETS.values())
+    raise IngestError(
+        f"{name}: an FHWA-layout file must carry its download name to tell which period it holds; "
+        f"expected one of {names} (or the same names ending in .csv)"
+    )
+
+
+PLAUSIBLE_MS = 86_400_000
+"""Global_Time values further than a day from every nominal start are left to the parser's bounds check (which
+names the line and column), not read as the time a file starts."""
+
+
+def first_recorded(head: bytes, layout: Layout) -> tuple[int, int] | None:
+    """(line number, Global_Time in ms) of the earliest Global_Time among the data lines of an FHWA-layout file's
+    ``head`` (:func:`layout_head`), ignoring lines that do not parse and times no NGSIM period is near; None when
+    there is none. An FHWA file lists its rows by Vehicle_ID, and its first vehicles are recorded from the start."""
+    at = layout.columns.index("global_time")
+    lines = head.split(b"\n")
+    if len(lines) > 1:
+        lines = lines[:-1]  # the last piece may be cut mid-line
+    earliest = None
+    header = layout.has_header
+    for number, raw in enumerate(lines, start=1):
+        text = raw.decode("utf-8", "replace").strip()
+        if not text:
+            continue
+        if header:  # the header line of an FHWA .csv
+            header = False
+            continue
+        fields = text.split(",") if layout.name == "fhwa-csv" else text.split()
+        try:
+            ms = int(float(fields[at].strip().strip('"')))
+        except (IndexError, ValueError, OverflowError):
+            continue
+        if min(abs(ms - start) for start in NOMINAL_START_MS.values()) > PLAUSIBLE_MS:
+            continue
+        if earliest is None or ms < earliest[1]:
+            earliest = (number, ms)
+    return earliest
+
+
+def _period(ds: int) -> str:
+    loc, period, download = DATASETS[ds]
+    return f"{loc} {period} ({download}, from {NOMINAL_START[ds].strftime('%Y-%m-%d %H:%M PDT')})"
+
+
+def check_period(name: str, head: bytes, layout: Layout) -> int:
+    """The dataset an FHWA-layout file ``name`` holds (:func:`dataset_for_name`), checked against the time its
+    first rows were recorded (:func:`first_recorded`): IngestError naming the file, the line and the period the
+    rows belong to when that is not the one its name says."""
+    ds = dataset_for_name(name)
+    first = first_recorded(head, layout)
+    if first is None:
+        return ds
+    line, ms = first
+    nearest = min(DATASETS, key=lambda d: abs(ms - NOMINAL_START_MS[d]))
+    if nearest == ds and abs(ms - NOMINAL_START_MS[ds]) <= MAX_START_DISTANCE_MS:
+        return ds
+    at = datetime.fromtimestamp(ms / 1000, PDT).strftime("%Y-%m-%d %H:%M:%S PDT")
+    if abs(ms - NOMINAL_START_MS[nearest]) <= MAX_START_DISTANCE_MS:
+        found = f"the start of {_period(nearest)}: the file is that period's, under another name"
+        fix = f"rename it to {DATASETS[nearest][2]}"
+    else:
+        found = f"more than {MAX_START_DISTANCE_MS // 60_000} min from the start of every NGSIM period"
+        fix = "put the FHWA file of that period there under its download name"
+    raise IngestError(
+        f"{name}: line {line}, column Global_Time: its rows start at {at} (Global_Time {ms}), {found}; its name says "
+        f"{_period(ds)}, so its rows would be published as that dataset: {fix}"
+    )
+
+
 def raw_layouts(files: list[Path]) -> dict[Path, Layout]:
     """The layout of each raw file (:func:`read_head`, :func:`detect_layout`); IngestError naming the first file
-    that is unreadable, empty or in none of the known layouts (a folder of other files fails here, before
-    anything starts)."""
+    that is unreadable, empty or in none of the known layouts, or an FHWA-layout file whose name is not the
+    download name of the period its rows hold (:func:`check_period`): a folder of other files, or of misnamed
+    ones, fails here, before anything starts."""
     layouts = {}
     for path in files:
         try:
@@ -180,4 +264,6 @@ def raw_layouts(files: list[Path]) -> dict[Path, Layout]:
             raise IngestError(f"{path.name}: the file is empty ({len(head):,} bytes, blank or none); expected NGSIM "
                               "trajectory rows")
         layouts[path] = detect_layout(path.name, head)
+        if layouts[path].name != "datagov-csv":
+            check_period(path.name, head, layouts[path])
     return layouts

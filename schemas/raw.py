@@ -15,7 +15,7 @@ from __future__ import annotations
 import pandera.polars as pa
 import polars as pl
 
-from schemas.headers import DATAGOV_HEADER, FHWA_HEADER, LAYOUTS  # noqa: F401 - part of this contract
+from schemas.headers import DATAGOV_HEADER, DATASETS, FHWA_HEADER, LAYOUTS  # noqa: F401 - part of this contract
 
 # Column contract shared by ingestion (writer) and staging (reader): name -> DuckDB type, in table order.
 PROVENANCE_COLUMNS: dict[str, str] = {
@@ -54,15 +54,6 @@ SOURCE_COLUMNS: dict[str, str] = {
 }
 RAW_COLUMNS: dict[str, str] = {**PROVENANCE_COLUMNS, **SOURCE_COLUMNS}
 
-# (location, period, download file name) by dataset_id, the reference order.
-DATASETS: dict[int, tuple[str, str, str]] = {
-    1: ("us-101", "0750am-0805am", "trajectories-0750am-0805am.txt"),
-    2: ("us-101", "0805am-0820am", "trajectories-0805am-0820am.txt"),
-    3: ("us-101", "0820am-0835am", "trajectories-0820am-0835am.txt"),
-    4: ("i-80", "0400-0415", "trajectories-0400-0415.txt"),
-    5: ("i-80", "0500-0515", "trajectories-0500-0515.txt"),
-    6: ("i-80", "0515-0530", "trajectories-0515-0530.txt"),
-}
 
 # ---------------------------------------------------------------------------------------------------------------
 # Ingestion's own tables and the Pandera models that guard all three (checked on every ingest).

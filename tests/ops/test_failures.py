@@ -104,3 +104,18 @@ def test_a_bad_value_in_a_raw_file_is_named_through_the_flow(raw_dir, prefect_se
     assert path.name in err and "line 7" in err and "Local_Y" in err, err
     assert "Traceback" not in res.stderr
     assert not (tmp_path / "wh" / "splits").exists()
+
+
+def test_an_fhwa_file_under_another_periods_name_is_named_and_no_server_is_started(tmp_path):
+    """The US-101 07:50 file under the I-80 16:00 name is told before anything starts, naming the right name."""
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    write_txt(raw / download_name(4), sample_rows(1))
+    res = _run(["etl", "--raw", str(raw), "--warehouse", str(tmp_path / "wh")], ops_env(None, tmp_path / "home"))
+    assert res.returncode == 1
+    err = res.stderr.replace("\n", "")
+    assert f"{download_name(4)}: line 1, column Global_Time: its rows start at 2005-06-15 07:50:30 PDT" in err, err
+    assert f"rename it to {download_name(1)}" in err
+    assert res.stderr.count("error:") == 1 and "Traceback" not in res.stderr
+    assert "Prefect server" not in res.stderr
+    assert not (tmp_path / "wh" / ".prefect").exists(), "a Prefect server was launched"
