@@ -58,7 +58,9 @@ t0 = time.perf_counter()
 result = run_sequence(Path({raw!r}), wh.root, EtlConfig(), code_root=Path({code!r}))
 seconds = time.perf_counter() - t0
 after = wh.db_path.stat()
-print(json.dumps({{"seconds": seconds, "skipped": len(result.skipped), "steps": len(result.steps),
+notes = [n for r in result.reports if r.stage == "publish splits" for n in r.notes]
+rewritten = [n.split(": ", 1)[1] for n in notes if n.startswith("written again: ")] or ["every file"]
+print(json.dumps({{"seconds": seconds, "skipped": len(result.skipped), "steps": len(result.steps), "files": rewritten,
                   "rewritten": (before.st_ino, before.st_mtime_ns) != (after.st_ino, after.st_mtime_ns),
                   "verified": verify_warehouse(wh.root).ok, "load_before": load, "load_after": os.getloadavg()[0]}}))
 """
@@ -98,7 +100,8 @@ def main() -> None:
         for run in range(1, args.runs + 1):
             out = child(RERUN.format(code=code, raw=str(raw), wh=wh), report=True)
             print(f"run {run}: re-run with one split file damaged {out['seconds']:.1f} s, {out['skipped']} of "
-                  f"{out['steps']} steps skipped, ngsim.duckdb rewritten: {out['rewritten']}, verified after: "
+                  f"{out['steps']} steps skipped, split files written again: {', '.join(out['files'])}, "
+                  f"ngsim.duckdb rewritten: {out['rewritten']}, verified after: "
                   f"{out['verified']}; load average {out['load_before']:.2f} before, {out['load_after']:.2f} after, "
                   f"{os.cpu_count()} cores")
     finally:
