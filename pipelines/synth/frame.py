@@ -105,13 +105,23 @@ class MeasurementErrors:
     jump_ft: float = 6.0
     bias_ft: float = 1.5
     """Std of a per-vehicle constant offset of the detected front edge, ft (queued vehicles overlap now and then)."""
-    hold_frames: int = 3
-    """v_Vel is the recorded displacement over this many frames, held for as many frames (a staircase)."""
-    glitch_per_s: float = 0.3
+    hold_frames: tuple[int, ...] = (1, 2, 2, 3)
+    """v_Vel is the recorded displacement over a step of h frames, held for those h frames (a staircase); each step's
+    h is drawn from these values with equal chance (1, 2 or 3 frames, 2 most often). Simulator 2.3 held every step
+    for 3 frames: v_Acc, the central difference of v_Vel over +-1 frame, was then a/0.2 s at the two frames around
+    each step and 0 between, so every true |a| above 0.3 m/s² (30-50 % of the rows) gave two jerk values beyond
+    15 ft/s³ per 0.3 s: the I-80 share beyond 15 ft/s³ was 0.33-0.42 against the facts' 22.8 % (§4.3), of which the
+    noiseless trajectories give 0.4 % and the glitches about 0.1. The real rows we hold show no fixed step (the
+    Peachtree v_Vel above 2 m/s keeps a value for 1 frame in 86 % of its runs, 2-5 frames in 5 %, 6 in 7 %); with
+    irregular steps a smooth acceleration no longer turns into a regular train of jerk spikes (15 min, seed 0:
+    0.21-0.26). The mix of step lengths was fitted with the glitches below to §4.3's jerk share, jerk std and sign
+    changes and the share of |v_Acc| > 3 m/s²; steps of 1 frame only give 99 % sign-change windows (band 60-90 %)."""
+    glitch_per_s: float = 0.22
     """Rate of tracking glitches per vehicle and second: the detected box jumps by N(0, glitch_ft) for a few frames
-    (0.3/s and 0.65 ft, from 0.45/s and 0.57 ft in simulator 2.2: the I-80 jerk std in ft/s³, the unit of the facts'
-    figure (pipelines.synth.realism), falls from ~43 to ~39 with the share of |v_Acc| > 3 m/s² still near 9 %)."""
-    glitch_ft: float = 0.65
+    (0.22/s of 0.62 ft since simulator 2.4, 0.3/s of 0.65 ft in 2.3: with the shorter steps of v_Vel each glitch gives
+    a larger v_Acc, so fewer and smaller ones keep the share of |v_Acc| > 3 m/s² near 7 % (facts §4.3: 8.99 %) and
+    the I-80 jerk std inside its band)."""
+    glitch_ft: float = 0.62
     acc_frames: int = 1
     """v_Acc is the central difference of the staircase v_Vel over this many frames either side: zero inside a step
     of the staircase and a jump at each step, so that its jerk changes sign far less often than that of a second
@@ -174,18 +184,24 @@ def _glitches(rng: np.random.Generator, n: int, rate_per_s: float, sd_ft: float)
     return np.cumsum(d[:n])
 
 
-def _staircase_speed(y_ft: np.ndarray, ids: np.ndarray, hold: int) -> np.ndarray:
-    """v_Vel as NGSIM's: the recorded displacement over the last `hold` frames, held constant for `hold` frames
-    from each vehicle's first frame (rows sorted by vehicle then frame, contiguous frames), ft/s, never negative."""
+def _staircase_speed(y_ft: np.ndarray, ids: np.ndarray, holds: np.ndarray) -> np.ndarray:
+    """v_Vel as NGSIM's: the recorded displacement over a step of h frames, held constant for those h frames, ft/s,
+    never negative (rows sorted by vehicle then frame, contiguous frames). The k-th step of a vehicle lasts
+    holds[first + k] frames (one value drawn per row; a vehicle uses as many as it has steps); its last step ends
+    at the vehicle's last frame."""
     n = len(y_ft)
     start = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
-    first = np.repeat(start, np.diff(np.r_[start, n]))
-    k = np.arange(n) - first  # frame index within the vehicle
     end = np.r_[start[1:], n]
+    first = np.repeat(start, end - start)
     last = np.repeat(end - 1, end - start)
-    upd = first + (k // hold) * hold  # the update frame of this row's step of the staircase
-    hi = np.minimum(upd + hold, last)
-    lo = np.maximum(hi - hold, first)
+    before = np.cumsum(holds) - holds
+    offset = before - before[first]  # frame offset of step k within the vehicle, stored at row first + k
+    begins = offset <= last - first
+    step_row = (first + offset)[begins]  # ascending: the first row of every step
+    step_hold = holds[begins]
+    k = np.searchsorted(step_row, np.arange(n), side="right") - 1
+    hi = np.minimum(step_row[k] + step_hold[k], last)
+    lo = np.maximum(hi - step_hold[k], first)
     span = np.maximum(hi - lo, 1)
     v = (y_ft[hi] - y_ft[lo]) / (span * DT)
     return np.maximum(v, 0.0)
@@ -251,7 +267,8 @@ def build_frame(trace: Trace, site: Site, period: Period, noise_ft: float, seed:
     gx, gy = np.round(gx, 3), np.round(gy, 3)
     if me.on:
         lane = g.lane_of(local_x * FT, y_m)
-        vel = np.round(_staircase_speed(local_y, ids, me.hold_frames), 2) + 0.0
+        holds = rng.choice(np.array(me.hold_frames, np.int64), n)  # drawn after the positions: they stay the same
+        vel = np.round(_staircase_speed(local_y, ids, holds), 2) + 0.0
         a_ft = _speed_difference(vel, ids, me.acc_frames)
         vacc = np.round(np.clip(a_ft, -me.acc_clip_ft, me.acc_clip_ft), 2) + 0.0
     else:

@@ -19,7 +19,7 @@ import pytest
 from pipelines.ingest import list_raw_files
 from pipelines.layouts import read_clean
 from pipelines.rawfolder import HEAD_BYTES, detect_layout
-from pipelines.synth import realism, writers
+from pipelines.synth import frame, realism, writers
 from pipelines.synth.api import period_seed, simulate_periods
 from pipelines.synth.cli import SIDECAR, run_dataset
 from pipelines.synth.sim import SIM_VERSION
@@ -156,14 +156,15 @@ def test_i80_hov_lane_is_hov_only(frames):
 def test_measurement_error_statistics(frames):
     # facts §4.3: 8.99 % of US-101 records above 3 m/s² (tolerance 5-14 %); more than one jerk sign change in 75 % of
     # 1-s windows (tolerance 50-95 %: v_Acc from a second difference of noisy positions gives 98 %). I-80 jerk beyond
-    # 15 ft/s³ (the unit from the real rows, test below) in 22.8 %: not reached (simulator 2.3: 0.30-0.34 on this
-    # 3-minute I-80 p2 run; at 15 minutes 0.33-0.34 at p2-p3 and 0.42-0.43 at p1, seeds 0-1; the facts band is
-    # 17-29 %), so on this run only a guard against getting worse: <= 0.40.
+    # 15 ft/s³ (the unit from the real rows, test below) in 22.8 %: the facts band, 17-29 %, with no extra tolerance
+    # (simulator 2.4's irregular v_Vel staircase: ~0.20 on this 3-minute I-80 p2 run; 2.3's 3-frame staircase gave
+    # 0.30-0.34 here and 0.33-0.42 at 15 minutes, and this was only a guard, <= 0.40).
     # (Until simulator 2.2 this checked |jerk| > 15 m/s³, 14-32 %, the wrong unit.)
     us = realism.acceleration_stats(frames["us-101"])
     i80 = realism.acceleration_stats(frames["i-80"])
     assert 0.05 <= us["acc_over_3"] <= 0.14, us
-    assert i80["jerk_over_15ft"] <= 0.40, i80
+    lo_share, hi_share = realism.JERK_SHARE_BAND
+    assert lo_share <= i80["jerk_over_15ft"] <= hi_share, i80
     assert 0.5 <= i80["sign_windows"] <= 0.95, i80
     # jerk std 33.4 ft/s³ = 10.2 m/s³ (band 7.6-12.8 m/s³, tolerance ±15 % on the band's ends)
     lo, hi = realism.JERK_STD_BAND
@@ -192,6 +193,23 @@ def test_jerk_rows_hold_on_real_ngsim_rows():
     assert st["jerk_std"] < 25.0, st
     share_lo, share_hi = realism.JERK_SHARE_BAND
     assert share_lo <= st["jerk_over_15ft"] <= share_hi, st
+
+
+def test_staircase_speed_holds_each_step():
+    # v_Vel (frame._staircase_speed): the k-th step of a vehicle lasts holds[first + k] frames, holds the displacement
+    # over those frames divided by their time, and the last step of a vehicle ends at its last frame.
+    y = np.array([0.0, 1.0, 3.0, 6.0, 10.0, 15.0, 0.0, 2.0, 4.0, 6.0])  # two vehicles: 6 and 4 frames
+    ids = np.array([1, 1, 1, 1, 1, 1, 2, 2, 2, 2])
+    holds = np.array([1, 3, 2, 1, 1, 1, 2, 2, 9, 9])  # vehicle 1: steps of 1, 3, 2 frames; vehicle 2: 2, 2
+    v = frame._staircase_speed(y, ids, holds)
+    dt = 0.1
+    # a step cut short by the vehicle's last frame keeps its length, ending there: vehicle 1's last step (rows 4-5)
+    # spans rows 3-5, vehicle 2's (rows 8-9) rows 7-9
+    want = [1.0 / dt, 9.0 / (3 * dt), 9.0 / (3 * dt), 9.0 / (3 * dt), 9.0 / (2 * dt), 9.0 / (2 * dt), 4.0 / (2 * dt),
+            4.0 / (2 * dt), 4.0 / (2 * dt), 4.0 / (2 * dt)]
+    assert np.allclose(v, want), v
+    # a vehicle never drives backwards on v_Vel, however the recorded position jitters
+    assert (frame._staircase_speed(np.array([0.0, -0.5, 0.2]), np.array([1, 1, 1]), np.array([1, 1, 1])) >= 0).all()
 
 
 def test_measurement_errors_spare_the_short_displacements():

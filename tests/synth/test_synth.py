@@ -202,14 +202,15 @@ def test_velocity_and_acceleration_match_positions(clean, noisy):
         assert err.quantile(0.99) <= 0.5 and err.max() <= 3.0, (site, err.max())
         acc = s.drop_nulls("dv")
         assert ((acc["dv"] - acc["v_acc"]).abs() <= 0.11).mean() >= 0.99
-    # with the measurement errors on, v_Vel is a staircase of the recorded displacement (held 3 frames) and v_Acc
+    # with the measurement errors on, v_Vel is a staircase of the recorded displacement (steps of 1-3 frames, 2 on
+    # average since simulator 2.4: it changes at about half the frames; 2.3's fixed 3-frame steps gave 1/3) and v_Acc
     # saturates at +-11.2 ft/s² (facts §0), while the 1-s average speed still matches the recorded positions
     s = noisy.sort("vehicle_id", "frame_id").with_columns(
         dy=(pl.col("local_y").shift(-10) - pl.col("local_y")).over("vehicle_id"),
         vm=pl.col("v_vel").rolling_mean(10).shift(-9).over("vehicle_id"),
         step=(pl.col("v_vel") != pl.col("v_vel").shift(1)).over("vehicle_id")).drop_nulls(["dy", "vm"])
     assert (s["dy"] - s["vm"]).abs().quantile(0.99) <= 2.0
-    assert 0.2 <= s["step"].mean() <= 0.36
+    assert 0.4 <= s["step"].mean() <= 0.56
     assert noisy["v_acc"].abs().max() == 11.2 and (noisy["v_acc"].abs() == 11.2).mean() < 0.2
     assert noisy["v_vel"].min() >= 0
 
