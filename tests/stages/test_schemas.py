@@ -140,6 +140,23 @@ def test_grid_presence_check_on_sparse_ids_uses_the_sorted_lookup():
     assert not grid_ids_present(bad.select(list(base) + GRID_COLUMNS))
 
 
+def test_grid_presence_map_rejects_an_id_of_another_frame_or_no_vehicle():
+    """The presence-map path (dense ids) at its edges: the largest id in the last frame passes; the same id one
+    frame earlier, where that vehicle has no row, fails; so does an id no vehicle carries, the largest of all."""
+    from schemas.features import grid_ids_present
+    from schemas.splits import GRID_COLUMNS
+
+    base = {"dataset_id": pl.Series([2, 2, 2], dtype=pl.Int8), "vehicle_id": pl.Series([1, 2, 9], dtype=pl.Int32),
+            "frame_id": pl.Series([5, 6, 6], dtype=pl.Int32), "line_number": pl.Series([1, 2, 3], dtype=pl.Int32)}
+    grid = {c: pl.Series([0, 0, 0], dtype=pl.Int32) for c in GRID_COLUMNS}
+    ok = pl.DataFrame({**base, **grid, "grid_38": pl.Series([0, 9, 2], dtype=pl.Int32)})
+    assert grid_ids_present(ok.select(list(base) + GRID_COLUMNS))
+    other_frame = ok.with_columns(grid_00=pl.Series([9, 0, 0], dtype=pl.Int32))  # vehicle 9 is only in frame 6
+    assert not grid_ids_present(other_frame.select(list(base) + GRID_COLUMNS))
+    no_vehicle = ok.with_columns(grid_12=pl.Series([0, 0, 10], dtype=pl.Int32))  # the largest id, no such vehicle
+    assert not grid_ids_present(no_vehicle.select(list(base) + GRID_COLUMNS))
+
+
 @pytest.mark.parametrize("line_offset", [0, 1 << 29], ids=["presence-map", "wide-key-range"])
 def test_repeated_row_key_rejected_on_both_paths(tables, line_offset):
     """The (dataset_id, line_number) check marks keys in a presence map when their range is narrow and counts

@@ -8,7 +8,7 @@ import numpy as np
 
 from pipelines.stages.common import sql_text
 from pipelines.stages.s2_features_maneuvers import label, label_in_halves
-from pipelines.stages.s3_features_neighbour_grid import fill_grid
+from pipelines.stages.s3_features_neighbour_grid import fill_grid, sorted_positions
 from schemas.features import GRID_COLUMNS
 
 
@@ -34,6 +34,17 @@ def test_grid_cells_and_the_last_visited_of_two_vehicles_in_one_cell():
     # 90 ft and more away is outside the grid; the ego itself (dy = 0 in its own lane) never appears
     far = _grid([2, 2], [100.0, 190.0], [1, 2], [1, 2])
     assert not far.any()
+
+
+def test_sorted_positions_match_searchsorted_on_ties_and_both_sides():
+    rng = np.random.default_rng(3)
+    keys = np.sort(rng.integers(0, 50, 2_000).astype(np.float64))  # many equal keys
+    needles = np.sort(np.concatenate((rng.integers(-5, 55, 1_500).astype(np.float64), keys[::7])))
+    for side in ("left", "right"):
+        assert np.array_equal(sorted_positions(keys, needles, side), np.searchsorted(keys, needles, side=side))
+    unsorted = needles[::-1].copy()  # out of order: searched the plain way, same answer
+    assert np.array_equal(sorted_positions(keys, unsorted, "left"), np.searchsorted(keys, unsorted, side="left"))
+    assert sorted_positions(keys, needles[:0], "right").size == 0
 
 
 def test_lane_change_and_braking_labels():
