@@ -10,6 +10,14 @@ nothing changed (its time, the steps skipped, and whether ngsim.duckdb was rewri
 Goal (issue 11): ETL + export <= 2x the copy, peak RSS <= 6 GB.
 The 1-minute load average is printed before and after (the machine is shared).
 
+Bytecode: the children run as Python runs on a user's machine by default, writing and reusing compiled bytecode:
+PYTHONDONTWRITEBYTECODE is removed from their environment and PYTHONPYCACHEPREFIX points at one folder owned by
+this bench (``--pycache``, default ``<tmp>/ngsim-bench-pycache``; nothing is written into .venv or the checkout).
+One untimed warm-up child first imports what the timed ones import (pipelines.etl, pipelines.export_mat, duckdb,
+and pandera's Polars backend, which the first validation registers and which imports hypothesis), so no timed
+child compiles source. (Our shells set PYTHONDONTWRITEBYTECODE=1 and the locked .venv holds no bytecode; every
+figure below from before 2026-12-17 04:00 was taken that way, compiling every import from source.)
+
 Last measured (2 cores, `flock /work/coord/timing.lock .venv/bin/python bench/etl_vs_copy.py --minutes 15`,
 10,037,098 rows, 1,576 MB):
 - 2026-12-16 18:24, before this session's changes, load 0.22 before / 2.02 after: ETL 59.5 s + export 7.6 s
@@ -106,11 +114,25 @@ print(json.dumps({{"seconds": t1 - t0, "skipped": result.skipped, "steps": [s.na
 """
 
 
+WARMUP_SCRIPT = r"""
+import json, sys
+sys.path.insert(0, {repo!r})
+import duckdb, polars
+import pipelines.etl, pipelines.export_mat, schemas.raw
+from pandera.backends.polars.register import register_polars_backends
+register_polars_backends()  # what the first Pandera validation of a Polars frame does (imports hypothesis)
+print(json.dumps({{"rss_kb": 0}}))
+"""
+
+CHILD_ENV: dict[str, str] = {}
+"""The children's environment: this one with bytecode written and reused under the bench's own folder (main)."""
+
+
 def child(code: str) -> tuple[dict, float, float]:
     """Runs ``code`` in a fresh interpreter; returns its last JSON line, wall seconds and its own peak RSS (GB,
     ``ru_maxrss`` of the child itself, which reports it)."""
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=CHILD_ENV or None)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         sys.exit(f"child failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
@@ -125,7 +147,11 @@ def main() -> None:
     ap.add_argument("--format", default="fhwa-txt", choices=["fhwa-txt", "fhwa-csv"])
     ap.add_argument("--raw", type=Path, default=None, help="folder of the six raw files (generated if empty)")
     ap.add_argument("--keep", action="store_true", help="keep the warehouse written by the ETL")
+    ap.add_argument("--pycache", type=Path, default=Path(tempfile.gettempdir()) / "ngsim-bench-pycache",
+                    help="the children's bytecode folder (PYTHONPYCACHEPREFIX)")
     args = ap.parse_args()
+    CHILD_ENV.update({k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"})
+    CHILD_ENV["PYTHONPYCACHEPREFIX"] = str(args.pycache.resolve())
 
     raw = args.raw or REPO / "warehouse" / "bench" / f"raw-{args.format}-{args.minutes:g}min-seed{args.seed}"
     ext = ".txt" if args.format == "fhwa-txt" else ".csv"
@@ -141,6 +167,9 @@ def main() -> None:
 
     work = Path(tempfile.mkdtemp(prefix="etl-bench-", dir=REPO / "warehouse" if (REPO / "warehouse").is_dir() else None))
     try:
+        child(WARMUP_SCRIPT.format(repo=str(REPO)))  # untimed: compiles the children's imports into --pycache
+        print(f"children: bytecode written and reused in {CHILD_ENV['PYTHONPYCACHEPREFIX']} (PYTHONDONTWRITEBYTECODE "
+              "unset), after one untimed warm-up child")
         load_before = os.getloadavg()[0]
         # copy, ETL, copy again: the mean of the two copies brackets the ETL against other load on the machine
         copy1, copy1_wall, copy_rss = child(COPY_SCRIPT.format(repo=str(REPO), files=files,
