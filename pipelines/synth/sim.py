@@ -46,7 +46,7 @@ from scipy.special import erfinv as _erfinv
 from pipelines.synth.model import FT, draw_vehicles, idm, min_jerk
 from pipelines.synth.sites import Period, Site
 
-SIM_VERSION = "2.3"
+SIM_VERSION = "2.4"
 """The traffic model's version, written to the sidecar: bump it whenever the simulated traffic changes
 (2.0: recording window from the first frame, stochastic car following, stop-and-go bottleneck, s1 gaps,
 heterogeneous desired speeds, log-normal lane-change durations; frame.py's measurement-error model.
@@ -63,7 +63,11 @@ exiting vehicles moving onto the US-101 off-ramp from 1,150 ft, US-101 p1 ramp d
 retuned (sites.py); tracking glitches 0.3/s of 0.65 ft (frame.py); I-80 merge decisions every 0.2 s (MERGE_EVERY)
 at the facts' critical gaps (0.24 / 0.34 s, plus 0.3 m), gap seeking up to the tail of the vehicle to merge behind
 (SYNC_T_FACTOR 0.1), the follower of a merged vehicle accepting half of its whole desired gap instead of half its
-time gap, I-80's lane 1 for HOV vehicles only."""
+time gap (replaced in 2.4), I-80's lane 1 for HOV vehicles only.
+2.4: the vehicle behind a vehicle that has just merged from the on-ramp relaxes only its time gap (to
+MERGE_RELAX_LAG0 = 0.3 of it), not its whole desired gap (which also shrank its standstill gap and its braking for
+a closing speed); on a site with an HOV-only lane (I-80) a discretionary move to the right costs half as much
+(HOV_SITE_RIGHT_PENALTY)."""
 DT = 0.1
 """Time step = NGSIM frame, s (10 Hz)."""
 UPSTREAM_M = 100.0
@@ -93,6 +97,15 @@ LC_THRESHOLD = 1.4
 LC_NOISE = 0.2
 """Scale of the logistic noise on a discretionary lane-change score, m/s²."""
 LEFT_BIAS = 0.8
+"""What a discretionary move to the left gains and one to the right costs, m/s² on the MOBIL score: drivers drift
+to the faster left lanes (issue 10: about 3.5 left changes for each right one among lanes 1-5; no facts value)."""
+HOV_SITE_RIGHT_PENALTY = 0.4
+"""What a discretionary move to the right costs instead on a site whose left-most lane is HOV-only (I-80, facts
+§1.2), m/s². There the lanes most drivers may use end at lane 2, and with LEFT_BIAS both ways through traffic piled
+up against the HOV lane: 3-min I-80 p1, last 150 ft: lane 2 at 9 m/s, lanes 5-6 at 16-17 m/s; 123 left changes
+among lanes 1-5 against 13 right ones (on-ramp vehicles made 2 of the left ones), 5.0-6.4 left for each right one
+on 15-minute runs (seeds 0-1). At 0.4 drivers there move back right when the right-hand lane is clearly faster:
+2.6-3.6 left for each right one (15-minute I-80 runs, seeds 0-1)."""
 AUX_PENALTY = 1.5
 MERGE_AVOID = 1.2
 """Incentive, m/s², for through traffic to leave (and not to enter) the through lane that on-ramp vehicles merge
@@ -113,15 +126,16 @@ MERGE_END_MARGIN_M = 0.5
 """A merging on-ramp vehicle still in its lane within this distance of the lane's end stops for the end."""
 MERGE_RELAX_S = 10.0
 MERGE_RELAX_T0 = 0.3
-MERGE_RELAX_LAG0 = 0.5
-"""Right after a merge from the on-ramp, the merged vehicle's time gap is MERGE_RELAX_T0 of its own, and the vehicle
-behind it accepts MERGE_RELAX_LAG0 of its whole desired gap (it answers its gap as if it were 1/MERGE_RELAX_LAG0
-times longer); both relax back linearly over MERGE_RELAX_S (facts §4.3: the new leader gap is about 0.58 and the
+MERGE_RELAX_LAG0 = 0.3
+"""Right after a merge from the on-ramp, the merged vehicle's time gap is MERGE_RELAX_T0 of its own, and so is the
+time gap of the vehicle behind it (MERGE_RELAX_LAG0; its standstill gap and its braking for a closing speed are
+not relaxed); both relax back linearly over MERGE_RELAX_S (facts §4.3: the new leader gap is about 0.58 and the
 new follower gap about 0.77 of the normal gap right after an I-80 merge, and both recover to about 0.88 within
-10 s). The merged vehicle's factor is lower than 0.58 because its measured gap includes the standstill and s1
-terms, which do not shrink. The follower's is lower than 0.77 because the merge is measured where the merging
-vehicle crosses the lane line, 1-3 s after the follower first reacts: at 0.77 it brakes harder in that time
-and the accepted lag gap comes out at 2.1-2.9 s on 6-minute runs (facts 1.68 s), at 0.5 at 1.9-2.5 s."""
+10 s). The factors are lower than 0.58 and 0.77 because the measured gaps include the standstill and s1 terms,
+which do not shrink, and because the merge is measured where the merging vehicle crosses the lane line, 1-3 s
+after the follower first reacts. Before simulator 2.4 the follower's whole desired gap was scaled by 0.5, which
+also halved its braking for a closing speed; with the time gap alone at 0.5 the accepted lag gap came out at
+1.9-2.4 s on 6-minute I-80 runs (seed 0; facts 1.68 s [1.47, 1.87]), at 0.3 at 1.5-2.0 s (seeds 0-1)."""
 EXIT_LANE_POWER = 3.0
 """How strongly off-ramp traffic enters on the right-hand lanes (the exit share of main lane k grows as k**power)."""
 HOV_TIME_GAP_FACTOR = 0.5
@@ -394,6 +408,7 @@ class Simulation:
         self.off_end = arr(lambda g: g.off_end)
         self.main = arr(lambda g: g.main, np.int64)
         self.hov = arr(lambda g: g.site.hov_lane or -1, np.int64)
+        self.right_penalty = arr(lambda g: HOV_SITE_RIGHT_PENALTY if g.site.hov_lane else LEFT_BIAS)
         self.drop_y0 = np.array([x.drop_y[0] for x in ws])
         self.drop_y1 = np.array([x.drop_y[1] for x in ws])
         self.any_drop = any(x.period.drop_ft for x in ws)
@@ -477,7 +492,7 @@ class Simulation:
         # A vehicle that has just merged from the on-ramp keeps a short gap to its new leader and relaxes to its
         # own time gap over MERGE_RELAX_S (facts §4.3: the new leader gap is about 0.58 of the normal gap right
         # after an I-80 merge and recovers within about 10 s).
-        # The vehicle behind it keeps about 0.77 of its normal gap and relaxes likewise (lag_relax, by leader).
+        # The vehicle behind it keeps a shorter time gap too and relaxes likewise (lag_relax, by leader).
         since = t - S[F_LCT0]
         merged = (S[F_LCO] == self.ramp_lane[w]) & (lane != self.ramp_lane[w]) & (since < MERGE_RELAX_S) & self.through_merge[w]
         lag_relax = np.ones(n)
@@ -543,9 +558,10 @@ class Simulation:
             gap = np.where(use_end, gap_end, gap)
             dv = np.where(use_end, v[i], dv)
             al = np.where(use_end, 0.0, al)
-            # Right behind a vehicle that has just merged, a driver accepts lag_relax of its normal gap.
-            gap = np.where(has & ~use_end, gap / lag_relax[ldc], gap)
             Ti = T[i]
+            # Right behind a vehicle that has just merged, a driver keeps lag_relax of its time gap (its standstill
+            # gap and its braking for a closing speed stay as they are).
+            Ti = np.where(has & ~use_end, Ti * lag_relax[ldc], Ti)
             # Drivers on an acceleration lane that ends in a taper run closer to its end than to a stopped vehicle.
             Ti = np.where(use_end & self.through_merge[w[i]], Ti * LANE_END_T_FACTOR, Ti)
             return idm(v[i], v0[i], Ti, s0[i], a[i], b[i], gap, dv, al)
@@ -792,8 +808,9 @@ class Simulation:
             # A ramp vehicle takes the first safe gap (facts §2.2: I-80 merges roll in at ~3.6 m/s), whatever
             # the target lane's speed.
             incentive = np.where(lc_ == ramp, np.maximum(incentive, 0.0), incentive)
-            # Moving left pays (faster lanes; facts: about 3.5 left for each right change among lanes 1-5).
-            incentive = incentive + np.where(d < 0, LEFT_BIAS, -LEFT_BIAS)
+            # Moving left pays (faster lanes; about 3.5 left for each right change among lanes 1-5), moving right
+            # costs (HOV_SITE_RIGHT_PENALTY on I-80).
+            incentive = incentive + np.where(d < 0, LEFT_BIAS, -self.right_penalty[wc])
             # Through traffic entering the auxiliary lane pays a penalty (it must leave again).
             incentive = np.where((tgt == aux) & ~ex, incentive - AUX_PENALTY, incentive)
             # Through traffic keeps out of the lane that on-ramp vehicles merge into, near the merge (it leaves
