@@ -11,6 +11,13 @@ pipelines/orchestration/launch.py), later runs are a fresh warehouse on a machin
 database starts from the template). Printed: rows, wall seconds per run, the server's own start time as ngsim
 reports it, whether a template was there, and the 1-minute load average before and after (the machine is shared).
 
+Bytecode: ``ngsim etl`` (and the server it starts) run as Python runs on a user's machine by default, writing and
+reusing compiled bytecode: PYTHONDONTWRITEBYTECODE is removed from their environment and PYTHONPYCACHEPREFIX
+points at a folder of the bench (nothing is written into .venv or the checkout). That folder is empty for run 1,
+a machine's first run, which compiles every module it imports; later runs reuse it. (Our shells set
+PYTHONDONTWRITEBYTECODE=1 and the locked .venv holds no bytecode, so before 2026-12-17 04:00 every run compiled
+everything it imported from source, the Prefect server included.)
+
 Last measured (2 cores, `flock /work/coord/timing.lock .venv/bin/python bench/etl_small.py --runs 2`, 62,391
 data lines):
 - 2026-12-16 18:10-18:15, before this session's changes (process-pool parse tasks, server started after the
@@ -28,6 +35,10 @@ data lines):
   (fresh warehouse, database from the template) 13.1 s, server start 7 s. Same slot, one fixed 59,458-line raw
   folder (/tmp/tidy11/ab.py): the session-start code db3eb74 28.9 s (server 21 s) vs this code with the
   template 15.1 s (server 8 s).
+- 2026-12-17 03:44, the checkout at 17dfa33 (plus others' uncommitted work), compiling from source, load 11.2 ->
+  11.35, 59,736 lines: run 1 25.4 s (server start 16 s), run 2 17.2 s (server 8 s). 03:56, the checkout at
+  1b878d0, with bytecode as above, load 8.3 -> 7.5, 62,531 lines (simulator 2.4): run 1 19.9 s (server 12 s),
+  run 2 12.7 s (server 5 s). Both under other members' load; not an A/B of the bytecode alone.
 """
 
 from __future__ import annotations
@@ -74,9 +85,13 @@ def main() -> None:
         raw = Path(tmp) / "raw"
         rows, stride = small_raw(raw, args.minutes, args.rows, args.seed)
         print(f"raw: 6 files, {rows:,} data lines ({args.minutes} min each, every {stride}th vehicle)")
+        pycache = Path(tmp) / "pycache"  # empty for run 1: a machine's first run compiles what it imports
+        print(f"bytecode: written and reused in {pycache} (PYTHONDONTWRITEBYTECODE unset), empty for run 1")
         for run in range(1, args.runs + 1):
             wh, home = Path(tmp) / f"wh{run}", Path(tmp) / f"prefect-home{run}"
-            env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_PROFILE")}
+            env = {k: v for k, v in os.environ.items()
+                   if k not in ("PREFECT_API_URL", "PREFECT_PROFILE", "PYTHONDONTWRITEBYTECODE")}
+            env["PYTHONPYCACHEPREFIX"] = str(pycache)
             env["PREFECT_HOME"] = str(home)
             env["NGSIM_CACHE_DIR"] = str(Path(tmp) / "cache")
             template = any((Path(tmp) / "cache").rglob("prefect-*.db"))
