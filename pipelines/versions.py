@@ -50,15 +50,33 @@ def module_file(module: str, root: Path = REPO_ROOT) -> Path | None:
     return None
 
 
+_TREES: dict[tuple[str, str], ast.Module] = {}
+"""Parsed sources by (path, text): every step's closure shares the project's modules, so each file is parsed and
+walked once per content instead of twice per step (0.66 -> 0.2 cpu-s for the step keys; the trees are read,
+never changed)."""
+_IMPORTS: dict[tuple[str, str], list[ast.Import | ast.ImportFrom]] = {}
+_LOADED: dict[tuple[str, str], frozenset[str]] = {}
+
+
+def _source(source: Path) -> tuple[tuple[str, str], ast.Module]:
+    """(the cache key, the syntax tree) of ``source`` as it is now (parsed again whenever its text differs)."""
+    key = (str(source), source.read_text())
+    if key not in _TREES:
+        _TREES[key] = ast.parse(key[1], filename=str(source))
+    return key, _TREES[key]
+
+
 def _imported_modules(source: Path, module: str, root: Path) -> set[str]:
     """Project modules imported by ``source`` (the file of ``module``)."""
-    tree = ast.parse(source.read_text(), filename=str(source))
+    key, tree = _source(source)
+    if key not in _IMPORTS:
+        _IMPORTS[key] = [node for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))]
     package = module if source.name == "__init__.py" else module.rpartition(".")[0]
     found: set[str] = set()
-    for node in ast.walk(tree):
+    for node in _IMPORTS[key]:
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
+        else:
             base = node.module or ""
             if node.level:
                 parts = package.split(".")
@@ -158,7 +176,9 @@ def loaded_sql(source: Path) -> set[str]:
     (``getattr(module, "sql_text")``)."""
     if Path(source).parts[-2:] == LOADER_MODULE:
         return set()  # the loader's own module, which loads no SQL file
-    tree = ast.parse(source.read_text(), filename=str(source))
+    key, tree = _source(source)
+    if key in _LOADED:
+        return set(_LOADED[key])
     bound = _bindings(tree)
     declared = _declared_names(tree, bound)
     docstrings = _docstrings(tree)
@@ -209,6 +229,7 @@ def loaded_sql(source: Path) -> set[str]:
             visit(child, inner)
 
     visit(tree, [])
+    _LOADED[key] = frozenset(names)
     return names
 
 
