@@ -54,7 +54,7 @@ ZLIB_LEVEL = 1
 files ~10 % larger, and the float track coordinates 3x faster and slightly smaller."""
 MAT_HEADER_BYTES = 128
 MAT_TEXT_BYTES = 116  # the descriptive text at the start of the header
-BATCH_ROWS = 1 << 20  # rows of a column deflated as one block: 4 MB of float32
+BATCH_ROWS = 1 << 20  # rows per Parquet read: 4 MB of float32, reused pages instead of a fresh column each time
 
 
 def tracks_cells(tracks: pl.DataFrame, vehicles: pl.DataFrame) -> np.ndarray:
@@ -122,12 +122,9 @@ def check_traj_size(split: str, rows: int) -> None:
 
 
 def read_column(samples: pq.ParquetFile, name: str) -> Iterator[np.ndarray]:
-    """One column of samples.parquet as float32 chunks of up to :data:`BATCH_ROWS` rows. The column is read
-    whole (its row groups decoded on pyarrow's threads; 26 MB of float32 for the full-scale train split): less
-    cpu than batches of it (2.5-2.6 instead of 2.7-3.0 cpu-s to read that split's 47 columns, one thread)."""
-    column = samples.read(columns=[name]).column(0).to_numpy().astype("<f4", copy=False)
-    for start in range(0, column.size, BATCH_ROWS):
-        yield column[start:start + BATCH_ROWS]
+    """One column of samples.parquet as float32 chunks of up to :data:`BATCH_ROWS` rows."""
+    for batch in samples.iter_batches(batch_size=BATCH_ROWS, columns=[name]):
+        yield batch.column(0).to_numpy(zero_copy_only=False).astype("<f4", copy=False)
 
 
 def traj_chunks(samples: pq.ParquetFile) -> Iterator[np.ndarray]:
