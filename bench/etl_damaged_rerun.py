@@ -26,6 +26,8 @@ other members' nice-19 jobs, children compiling from source (before the bytecode
   4.9 s (train/tracks.parquet alone); ngsim.duckdb not rewritten, verified after, both.
 - 2026-12-17 03:55, with bytecode as above, load 7.2-8.5: 57c747a 9.1 s and 9.3 s (every split file); ef3dbd0
   4.2 s and 4.3 s (train/tracks.parquet alone); ngsim.duckdb not rewritten, verified after, both.
+- 2026-12-17 04:05, with bytecode, load 1.5-3.2: 57c747a 9.3 s and 8.4 s (every split file); ef3dbd0 4.1 s and
+  3.7 s (train/tracks.parquet alone); ngsim.duckdb not rewritten, verified after, both.
 """
 
 from __future__ import annotations
