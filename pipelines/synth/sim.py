@@ -67,7 +67,8 @@ time gap (replaced in 2.4), I-80's lane 1 for HOV vehicles only.
 2.4: the vehicle behind a vehicle that has just merged from the on-ramp relaxes only its time gap (to
 MERGE_RELAX_LAG0 = 0.3 of it), not its whole desired gap (which also shrank its standstill gap and its braking for
 a closing speed); on a site with an HOV-only lane (I-80) a discretionary move to the right costs half as much
-(HOV_SITE_RIGHT_PENALTY)."""
+(HOV_SITE_RIGHT_PENALTY); the measurement errors' v_Vel staircase steps irregularly over 1-3 frames (2 most often;
+was a fixed 3) and tracking glitches are 0.22/s of 0.62 ft (frame.py)."""
 DT = 0.1
 """Time step = NGSIM frame, s (10 Hz)."""
 UPSTREAM_M = 100.0
