@@ -174,28 +174,50 @@ class CheckReport:
 
 def verify_splits(folder: Path, manifest: dict | None = None) -> list[str]:
     """What is wrong with a published split folder against its manifest's file checksums (empty when all
-    match; a manifest without checksums is checked for presence of the files only)."""
+    match; a manifest without checksums is checked for presence of the files only). The version folder and each
+    split folder must be real folders: a symbolic link (to copies elsewhere, say) is damage."""
     folder = Path(folder)
+    if why := folder_problem(folder):
+        return [why]
     if manifest is None:
         try:
             manifest = json.loads((folder / "manifest.json").read_bytes())
         except (OSError, ValueError) as exc:
             return [f"{folder / 'manifest.json'} is unreadable ({exc})"]
+    present = [split for split in SPLITS if (folder / split).is_symlink() or (folder / split).exists()]
+    not_folders = {split: why for split in present if (why := folder_problem(folder / split))}
+    problems = list(not_folders.values())
     expected = (manifest.get("checksums") or {}).get("files") if isinstance(manifest, dict) else None
     if not isinstance(expected, dict):  # an older manifest: the files' presence only
-        return [f"{folder / split / name} is missing" for split in SPLITS
-                for name in ("samples.parquet", "tracks.parquet", "vehicles.parquet")
-                if not (folder / split / name).is_file()]
-    problems = [why for rel, want in sorted(expected.items()) if (why := file_problem(folder / rel, want))]
+        return problems + [f"{folder / split / name} is missing" for split in SPLITS if split not in not_folders
+                           for name in ("samples.parquet", "tracks.parquet", "vehicles.parquet")
+                           if not (folder / split / name).is_file()]
+    problems += [why for rel, want in sorted(expected.items())
+                 if Path(rel).parts[0] not in not_folders and (why := file_problem(folder / rel, want))]
     for path in sorted(folder.rglob("*.parquet")):
-        if str(path.relative_to(folder)) not in expected:
+        rel = path.relative_to(folder)
+        if rel.parts[0] not in not_folders and str(rel) not in expected:
             problems.append(f"{path} is not in the manifest")
     return problems
 
 
-def file_problem(path: Path, want: dict) -> str | None:
+def folder_problem(path: Path) -> str | None:
+    """What is wrong with a folder of a published split version: it must be a real folder, not a symbolic link
+    (whose files would live elsewhere) or a file; None when it is one."""
+    try:
+        st = path.lstat()
+    except OSError:
+        return f"{path} is missing"
+    if stat.S_ISLNK(st.st_mode):
+        return f"{path} is not a folder (a symbolic link)"
+    if not stat.S_ISDIR(st.st_mode):
+        return f"{path} is not a folder"
+    return None
+
+
+def file_problem(path: Path, want: dict, contents: bool = True) -> str | None:
     """What is wrong with one published file against its manifest entry ``want`` (``{"sha256", "bytes"}``);
-    None when it matches."""
+    None when it matches. ``contents=False``: its type and size only (no hashing)."""
     try:
         st = path.lstat()
     except OSError:
@@ -204,23 +226,26 @@ def file_problem(path: Path, want: dict) -> str | None:
         return f"{path} is not a regular file"
     if st.st_size != want.get("bytes"):
         return f"{path} has {st.st_size:,} bytes, the manifest says {want.get('bytes'):,}"
-    if file_sha256(path) != want.get("sha256"):
+    if contents and file_sha256(path) != want.get("sha256"):
         return f"{path}: its sha256 differs from the manifest's (the file was changed)"
     return None
 
 
 def split_repair(wh: Warehouse, version: str) -> tuple[bytes, set[str]] | None:
     """(the manifest's bytes, the files of :data:`schemas.warehouse.SPLIT_FILES` to write again) when the only
-    damage of split version ``version`` is in its Parquet files: ``splits/CURRENT`` names it, and its
-    ``manifest.json`` is byte for byte the copy kept in ``manifests/`` and lists the nine files with checksums.
-    None when the version must be published whole (a damaged pointer or manifest, another version published)."""
+    damage of split version ``version`` is in its Parquet files: ``splits/CURRENT`` names it, its folder is a real
+    folder, and its ``manifest.json`` is byte for byte the copy kept in ``manifests/`` and lists the nine files with
+    checksums. None when the version must be published whole (a damaged pointer or manifest, another version
+    published). The files named are those missing, of another type or size, or in a split folder that is not a
+    real folder; their contents are not hashed here: :func:`pipelines.publish.repair_outputs` hashes every file
+    it keeps once, after linking it, and writes again those that differ."""
     try:
         folder = wh.current_splits()
         manifest_bytes = (folder / "manifest.json").read_bytes()
         kept = (wh.manifests_root / f"{version}.json").read_bytes()
     except (WarehouseError, OSError):
         return None
-    if folder.name != version or manifest_bytes != kept:
+    if folder.name != version or manifest_bytes != kept or folder_problem(folder):
         return None
     try:
         manifest = json.loads(manifest_bytes)
@@ -231,7 +256,8 @@ def split_repair(wh: Warehouse, version: str) -> tuple[bytes, set[str]] | None:
             or not all(isinstance(want, dict) for want in files.values())
             or not all(isinstance(manifest.get("splits", {}).get(s), dict) for s in SPLITS)):
         return None
-    return manifest_bytes, {rel for rel, want in files.items() if file_problem(folder / rel, want)}
+    return manifest_bytes, {rel for rel, want in files.items()
+                            if folder_problem(folder / Path(rel).parts[0]) or file_problem(folder / rel, want, False)}
 
 
 def database_problems(db_path: Path, manifest: dict | None) -> list[str]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import stat
 from concurrent.futures import Future, ThreadPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
@@ -311,41 +312,65 @@ def publish_outputs(db_path: Path, warehouse: Warehouse, config: EtlConfig, vers
 
 def repair_outputs(db_path: Path, warehouse: Warehouse, version: str, manifest_bytes: bytes,
                    damaged: set[str]) -> list[StageReport] | None:
-    """Writes again only the ``damaged`` files of ``splits/<version>/`` from the published ``db_path`` (opened
+    """Writes again the ``damaged`` files of ``splits/<version>/`` from the published ``db_path`` (opened
     read-only), whose manifest ``manifest_bytes`` stays as it is: the version is built in ``.build/`` from the
-    files written again and hard links to the sound ones, and swapped in whole
-    (:meth:`schemas.warehouse.Warehouse.publish_splits`). A file written again must have the sha256 and size that
-    the manifest records for it: it is then byte for byte the file that was validated when the version was first
-    published, so it is not validated again. None (nothing published) when one differs: the caller publishes the
-    version whole, with a new manifest."""
+    files written again and the sound ones, and swapped in whole
+    (:meth:`schemas.warehouse.Warehouse.publish_splits`). A sound file is hard-linked into the staged folder
+    only when its published name is its only one and lies inside the version folder (:func:`own_file`), else
+    copied, so that no published file shares its inode with a file elsewhere. Every staged file is then hashed
+    once against the manifest: a kept one that differs is written again too. A file written again must have the
+    sha256 and size that the manifest records for it: it is then byte for byte the file that was validated when
+    the version was first published, so it is not validated again. None (nothing published) when one differs:
+    the caller publishes the version whole, with a new manifest."""
     timer = Timer()
     manifest = json.loads(manifest_bytes)
     expected = manifest["checksums"]["files"]
     published = warehouse.splits_root / version
     staged = _staged_folder(warehouse, version)
     try:
-        if damaged:
+        kept = sorted(set(expected) - damaged)
+        for rel in kept:
+            (staged / rel).parent.mkdir(exist_ok=True)
+            if own_file(published / rel, published):
+                link_or_copy(published / rel, staged / rel)
+            else:
+                shutil.copyfile(published / rel, staged / rel)
+        changed = {rel for rel in kept if file_checksum(staged / rel) != expected[rel]}
+        for rel in changed:
+            (staged / rel).unlink()
+        rewrite = damaged | changed
+        if rewrite:
             with connect(db_path, read_only=True) as con:
-                _write_split_files(con, staged, damaged, check=False)
-        for rel in sorted(damaged):
+                _write_split_files(con, staged, rewrite, check=False)
+        for rel in sorted(rewrite):
             if file_checksum(staged / rel) != expected[rel]:
                 shutil.rmtree(staged, ignore_errors=True)
                 return None
-        for rel in sorted(set(expected) - damaged):
-            link_or_copy(published / rel, staged / rel)
         (staged / "manifest.json").write_bytes(manifest_bytes)
     except BaseException:
         shutil.rmtree(staged, ignore_errors=True)
         raise
     warehouse.publish_splits(staged, version)
-    notes = {f"written again: {rel}": 1 for rel in sorted(damaged)}
-    notes[f"kept as published: {len(expected) - len(damaged)} of {len(expected)} files"] = 1
+    notes = {f"written again: {rel}": 1 for rel in sorted(rewrite)}
+    notes[f"kept as published: {len(expected) - len(rewrite)} of {len(expected)} files"] = 1
     for split in SPLITS:
         counts = manifest["splits"][split]
         notes.update({f"{split} samples": counts["samples"], f"{split} track rows": counts["track_rows"],
                       f"{split} vehicles": counts["vehicles"]})
     total = sum(manifest["splits"][split]["samples"] for split in SPLITS)
     return [StageReport("publish splits", f"splits/{version}", total, total, {}, notes, timer.seconds)]
+
+
+def own_file(path: Path, folder: Path) -> bool:
+    """True when ``path`` is a regular file whose only name is ``path`` and which lies inside ``folder`` (no
+    symbolic link on the way out of it): a hard link to it then shares its inode with no file outside the
+    warehouse (a user's own ``ln``/``cp -al`` copy, or a split folder linked in from elsewhere)."""
+    try:
+        st = path.lstat()
+        inside = path.resolve(strict=True).is_relative_to(folder.resolve(strict=True))
+    except OSError:
+        return False
+    return stat.S_ISREG(st.st_mode) and st.st_nlink == 1 and inside
 
 
 def link_or_copy(source: Path, target: Path) -> None:

@@ -5,6 +5,7 @@ datasets present and where the data came from. No dataset disappears without an 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -370,6 +371,34 @@ def test_a_rerun_whose_only_damage_is_one_split_file_writes_that_file_alone(ware
     publish = [r for r in result.reports if r.stage == PUBLISH]
     assert "written again: train/tracks.parquet" in publish[0].notes, publish
     assert [p.name for p in wh.build_dir.iterdir() if not p.name.endswith(".lock")] == []
+
+
+@pytest.mark.slow
+def test_a_repair_shares_no_inode_with_a_file_outside_the_version_folder(warehouse_copy, sim_raw, code_root, tmp_path):
+    """train/ a symbolic link to correct copies outside the warehouse, a user's own hard link to test/vehicles.parquet,
+    and one flipped byte in val/tracks.parquet: the symlinked folder is damage ("not a folder"), and after the
+    re-run train/ is a real folder and no published file shares its inode with a file outside splits/<v>/ (before:
+    the repair hard-linked the outside files into the published version)."""
+    wh = Warehouse(warehouse_copy)
+    folder = wh.current_splits()
+    outside = tmp_path / "outside-train"
+    shutil.move(folder / "train", outside)
+    (folder / "train").symlink_to(outside)
+    mine = tmp_path / "my-vehicles.parquet"
+    os.link(folder / "test" / "vehicles.parquet", mine)
+    assert verify_splits(folder) == [f"{folder / 'train'} is not a folder (a symbolic link)"]
+    _flip_byte(folder / "val" / "tracks.parquet", 200)
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    folder = wh.current_splits()
+    assert not (folder / "train").is_symlink() and (folder / "train").is_dir()
+    outside_inodes = {p.stat().st_ino for p in [*outside.iterdir(), mine]}
+    for rel in json.loads((folder / "manifest.json").read_bytes())["checksums"]["files"]:
+        st = (folder / rel).stat()
+        assert st.st_ino not in outside_inodes and st.st_nlink == 1, rel
+    assert verify_warehouse(warehouse_copy).ok
+    publish = [r for r in result.reports if r.stage == PUBLISH][0]
+    assert {"written again: val/tracks.parquet", "written again: train/samples.parquet"} <= set(publish.notes)
+    assert not any(n == "written again: test/vehicles.parquet" for n in publish.notes)  # copied, not rebuilt
 
 
 @pytest.mark.slow
