@@ -184,11 +184,13 @@ def verify_splits(folder: Path, manifest: dict | None = None) -> list[str]:
             manifest = json.loads((folder / "manifest.json").read_bytes())
         except (OSError, ValueError) as exc:
             return [f"{folder / 'manifest.json'} is unreadable ({exc})"]
+    if why := manifest_problem(manifest):
+        return [f"{folder / 'manifest.json'} is damaged: {why}"]
     present = [split for split in SPLITS if (folder / split).is_symlink() or (folder / split).exists()]
     not_folders = {split: why for split in present if (why := folder_problem(folder / split))}
     problems = list(not_folders.values())
-    expected = (manifest.get("checksums") or {}).get("files") if isinstance(manifest, dict) else None
-    if not isinstance(expected, dict):  # an older manifest: the files' presence only
+    expected = manifest.get("checksums", {}).get("files")
+    if expected is None:  # an older manifest: the files' presence only
         return problems + [f"{folder / split / name} is missing" for split in SPLITS if split not in not_folders
                            for name in ("samples.parquet", "tracks.parquet", "vehicles.parquet")
                            if not (folder / split / name).is_file()]
@@ -251,10 +253,12 @@ def split_repair(wh: Warehouse, version: str) -> tuple[bytes, set[str]] | None:
         manifest = json.loads(manifest_bytes)
     except ValueError:
         return None
-    files = (manifest.get("checksums") or {}).get("files") if isinstance(manifest, dict) else None
-    if (manifest.get("data_version") != version or not isinstance(files, dict) or set(files) != set(SPLIT_FILES)
-            or not all(isinstance(want, dict) for want in files.values())
-            or not all(isinstance(manifest.get("splits", {}).get(s), dict) for s in SPLITS)):
+    if manifest_problem(manifest) or manifest.get("data_version") != version:
+        return None
+    files = manifest.get("checksums", {}).get("files")
+    counts = ("samples", "track_rows", "vehicles")
+    if (files is None or set(files) != set(SPLIT_FILES)
+            or not all(type(manifest["splits"].get(s, {}).get(c)) is int for s in SPLITS for c in counts)):
         return None
     return manifest_bytes, {rel for rel, want in files.items()
                             if folder_problem(folder / Path(rel).parts[0]) or file_problem(folder / rel, want, False)}
@@ -270,7 +274,7 @@ def database_problems(db_path: Path, manifest: dict | None) -> list[str]:
         return [f"{db_path} cannot be opened as a DuckDB database ({str(exc).splitlines()[0]})"]
     try:
         expected = (manifest or {}).get("checksums", {}).get("tables")
-        if not isinstance(expected, dict):
+        if expected is None:
             return []
         try:
             got = table_checksums(con)
@@ -294,11 +298,48 @@ def database_problems(db_path: Path, manifest: dict | None) -> list[str]:
 
 
 def published_manifest(wh: Warehouse) -> tuple[dict | None, str | None]:
-    """(manifest of the published split version, None) or (None, why it cannot be read)."""
+    """(manifest of the published split version, None) or (None, why it cannot be read): a manifest with a
+    field of the wrong type (:func:`manifest_problem`) is damaged like an unreadable one."""
     try:
-        return wh.splits_manifest(), None
+        manifest = wh.splits_manifest()
     except WarehouseError as exc:
         return None, str(exc)
+    if why := manifest_problem(manifest):
+        path = wh.current_splits() / "manifest.json"
+        return None, f"{path} is damaged: {why}; `ngsim etl --warehouse {wh.root}` publishes the splits again"
+    return manifest, None
+
+
+def manifest_problem(manifest: object) -> str | None:
+    """Why a parsed manifest.json is not one a publish writes, field by field it reads (None when each field
+    present has its type; older manifests lack some): data_version a string; checksums an object of "files"
+    (path -> {"sha256" string, "bytes" integer}) and "tables" (name -> {"rows" integer, "hash" string}); splits
+    an object of objects; datasets a list of objects with an integer "id"; provenance an object or null."""
+    if not isinstance(manifest, dict):
+        return "expected a JSON object"
+    if not isinstance(manifest.get("data_version", ""), str):
+        return "data_version is not a string"
+    checksums = manifest.get("checksums", {})
+    if not isinstance(checksums, dict):
+        return "checksums is not an object"
+    if "checksums" in manifest:
+        for kind, fields in (("files", {"sha256": str, "bytes": int}), ("tables", {"rows": int, "hash": str})):
+            entries = checksums.get(kind)
+            if not isinstance(entries, dict):
+                return f"checksums.{kind} is not an object"
+            for name, entry in entries.items():
+                if not (isinstance(entry, dict) and all(type(entry.get(f)) is t for f, t in fields.items())):
+                    return (f"checksums.{kind}[{name!r}] is not an object of "
+                            + ", ".join(f"{f} ({t.__name__})" for f, t in fields.items()))
+    splits = manifest.get("splits", {})
+    if not isinstance(splits, dict) or not all(isinstance(v, dict) for v in splits.values()):
+        return "splits is not an object of objects"
+    datasets = manifest.get("datasets", [])
+    if not isinstance(datasets, list) or not all(isinstance(d, dict) and type(d.get("id")) is int for d in datasets):
+        return "datasets is not a list of objects with an integer id"
+    if not isinstance(manifest.get("provenance"), (dict, type(None))):
+        return "provenance is not an object"
+    return None
 
 
 def verify_warehouse(warehouse_dir: Path) -> CheckReport:
@@ -425,7 +466,7 @@ def database_damage(wh: Warehouse, manifest: dict | None) -> tuple[str | None, l
 
 def _with_table_checksums(manifest: dict | None) -> dict | None:
     """``manifest`` when it holds table checksums to check ngsim.duckdb against, else None."""
-    if manifest is not None and isinstance(manifest.get("checksums", {}).get("tables"), dict):
+    if manifest is not None and manifest.get("checksums", {}).get("tables") is not None:
         return manifest
     return None
 
@@ -466,7 +507,7 @@ def version_manifest(wh: Warehouse, version: str) -> dict | None:
             manifest = json.loads(path.read_bytes())
         except (OSError, ValueError):
             continue
-        if isinstance(manifest, dict):
+        if manifest_problem(manifest) is None:
             return manifest
     return None
 

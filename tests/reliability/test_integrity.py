@@ -44,6 +44,14 @@ def _delete_dataset_4(wh):  # what `ngsim sql` could do before it was sandboxed
     con.close()
 
 
+def _checksums_a_list(wh, both=False):  # a hand-edited manifest whose field has the wrong type
+    folder = Warehouse(wh).current_splits()
+    text = json.dumps({"data_version": folder.name, "checksums": [1], "splits": {}})
+    (folder / "manifest.json").write_text(text)
+    if both:  # the copy kept in manifests/ too: ngsim.duckdb has no manifest left to be checked against
+        (Warehouse(wh).manifests_root / f"{folder.name}.json").write_text(text)
+
+
 DAMAGE = {
     "rows deleted": (_delete_dataset_4, "table raw.trajectories has"),
     "database clobbered": (lambda wh: (wh / "ngsim.duckdb").write_bytes(b"1\n\n\n"), "cannot be opened as a DuckDB"),
@@ -53,6 +61,9 @@ DAMAGE = {
     "pointer clobbered": (lambda wh: (wh / "splits" / "CURRENT").write_bytes(b"1\n"), "CURRENT"),
     "manifest clobbered": (lambda wh: (Warehouse(wh).current_splits() / "manifest.json").write_text("{"),
                            "manifest.json is damaged"),
+    "manifest field of the wrong type": (_checksums_a_list, "manifest.json is damaged: checksums is not an object"),
+    "both manifests' field of the wrong type": (lambda wh: _checksums_a_list(wh, both=True),
+                                                "manifest.json is damaged: checksums is not an object"),
     "parquet changed": (lambda wh: _flip_byte(Warehouse(wh).current_splits() / "train" / "tracks.parquet", 200),
                         "train/tracks.parquet: its sha256 differs"),
     "parquet removed": (lambda wh: (Warehouse(wh).current_splits() / "test" / "samples.parquet").unlink(),
