@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import ast
 import hashlib
-from collections import Counter
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -93,33 +92,134 @@ class SqlNameError(ValueError):
     by that file; the message names the source file and line."""
 
 
-def _bindings(tree: ast.Module) -> Counter[str]:
-    """How many times each name is bound anywhere in the module, in any scope: assignments (augmented and
-    annotated ones, ``for``, ``with ... as``, ``:=`` and comprehension targets, ``del``), parameters, ``def``
-    and ``class`` names, imports, ``except ... as``, ``global``/``nonlocal`` declarations and match patterns."""
-    bound: Counter[str] = Counter()
-    for node in ast.walk(tree):
+_FUNCTIONS = (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)
+_COMPREHENSIONS = (ast.ListComp, ast.SetComp, ast.DictComp, ast.GeneratorExp)
+_SCOPES = (*_FUNCTIONS, ast.ClassDef, *_COMPREHENSIONS)
+"""The nodes that open a scope of their own (the module is the outermost one)."""
+Bindings = dict[tuple[int, str], list[int]]
+"""Where each name is bound: ``{(id(scope node), name): [line, ...]}``."""
+
+
+def _declared_here(scope: ast.AST) -> tuple[set[str], set[str]]:
+    """(``global`` names, ``nonlocal`` names) declared in ``scope``'s own body (not in a scope nested in it)."""
+    glob: set[str] = set()
+    nonloc: set[str] = set()
+    todo = list(ast.iter_child_nodes(scope))
+    while todo:
+        node = todo.pop()
+        if isinstance(node, ast.Global):
+            glob.update(node.names)
+        elif isinstance(node, ast.Nonlocal):
+            nonloc.update(node.names)
+        if not isinstance(node, _SCOPES):
+            todo.extend(ast.iter_child_nodes(node))
+    return glob, nonloc
+
+
+def _bindings(tree: ast.Module) -> Bindings:
+    """Every binding of a name, by the scope it binds in (Python's rules): assignments (augmented and annotated
+    ones, ``for``, ``with ... as``, comprehension targets, ``del``), parameters, ``def`` and ``class`` names,
+    imports, ``except ... as`` and match patterns bind in their own scope; ``:=`` in the nearest scope that is
+    not a comprehension; a name declared ``global`` binds in the module, one declared ``nonlocal`` in every
+    enclosing function (the declarations count as bindings themselves)."""
+    bound: Bindings = {}
+    Chain = list[tuple[ast.AST, set[str], set[str]]]
+
+    def bind(chain: Chain, name: str, line: int, walrus: bool = False) -> None:
+        at = len(chain) - 1
+        while walrus and isinstance(chain[at][0], _COMPREHENSIONS):
+            at -= 1
+        scope, glob, nonloc = chain[at]
+        if name in glob:
+            scopes = [chain[0][0]]
+        elif name in nonloc:
+            scopes = [s for s, _, _ in chain[1:at] if isinstance(s, _FUNCTIONS)]
+        else:
+            scopes = [scope]
+        for s in scopes:
+            bound.setdefault((id(s), name), []).append(line)
+
+    def enter(node: ast.AST, chain: Chain) -> Chain:
+        return [*chain, (node, *_declared_here(node))]
+
+    def bind_arguments(args: ast.arguments, chain: Chain) -> None:
+        for a in [*args.posonlyargs, *args.args, args.vararg, *args.kwonlyargs, args.kwarg]:
+            if a is not None:
+                bind(chain, a.arg, a.lineno)
+
+    def visit(node: ast.AST, chain: Chain) -> None:
+        line = getattr(node, "lineno", 0)
+        if isinstance(node, ast.NamedExpr):
+            bind(chain, node.target.id, line, walrus=True)
+            visit(node.value, chain)
+            return
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            bind(chain, node.name, line)
+            outside = [*node.decorator_list, *((*node.bases, *node.keywords) if isinstance(node, ast.ClassDef)
+                                               else (*node.args.defaults, *node.args.kw_defaults))]
+            for child in outside:
+                if child is not None:
+                    visit(child, chain)
+            inner = enter(node, chain)
+            if not isinstance(node, ast.ClassDef):
+                bind_arguments(node.args, inner)
+            for statement in node.body:
+                visit(statement, inner)
+            return
+        if isinstance(node, ast.Lambda):
+            for child in [*node.args.defaults, *node.args.kw_defaults]:
+                if child is not None:
+                    visit(child, chain)
+            inner = enter(node, chain)
+            bind_arguments(node.args, inner)
+            visit(node.body, inner)
+            return
+        if isinstance(node, _COMPREHENSIONS):
+            visit(node.generators[0].iter, chain)  # evaluated in the enclosing scope
+            inner = enter(node, chain)
+            for i, generator in enumerate(node.generators):
+                visit(generator.target, inner)
+                if i:
+                    visit(generator.iter, inner)
+                for condition in generator.ifs:
+                    visit(condition, inner)
+            for part in ((node.key, node.value) if isinstance(node, ast.DictComp) else (node.elt,)):
+                visit(part, inner)
+            return
         if isinstance(node, ast.Name) and isinstance(node.ctx, (ast.Store, ast.Del)):
-            bound[node.id] += 1
-        elif isinstance(node, ast.arg):
-            bound[node.arg] += 1
-        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-            bound[node.name] += 1
+            bind(chain, node.id, line)
         elif isinstance(node, ast.alias):
-            bound[node.asname or node.name.split(".")[0]] += 1
+            bind(chain, node.asname or node.name.split(".")[0], line)
         elif isinstance(node, (ast.Global, ast.Nonlocal)):
-            bound.update(node.names)
+            for name in node.names:
+                bind(chain, name, line)
         elif isinstance(node, ast.ExceptHandler | ast.MatchAs | ast.MatchStar) and node.name:
-            bound[node.name] += 1
+            bind(chain, node.name, line)
         elif isinstance(node, ast.MatchMapping) and node.rest:
-            bound[node.rest] += 1
+            bind(chain, node.rest, line)
+        for child in ast.iter_child_nodes(node):
+            visit(child, chain)
+
+    visit(tree, [(tree, set(), set())])
     return bound
 
 
-def _declared_names(tree: ast.Module, bound: Counter[str]) -> dict[str, tuple[str, ...]]:
+def _lines(bound: Bindings, scope: ast.AST, name: str) -> list[int]:
+    """The lines where ``name`` is bound in ``scope`` (empty when it is not bound there)."""
+    return sorted(bound.get((id(scope), name), []))
+
+
+def _reads_module_name(name: str, chain: list[ast.AST], bound: Bindings) -> bool:
+    """True when ``name``, read in the innermost scope of ``chain`` (the module first), is the module's own:
+    no function or comprehension on the way binds it (a class body's names are seen only in that body)."""
+    return all(not _lines(bound, scope, name) for scope in chain[1:]
+               if scope is chain[-1] or not isinstance(scope, ast.ClassDef))
+
+
+def _declared_names(tree: ast.Module, bound: Bindings) -> dict[str, tuple[str, ...]]:
     """Module-level names bound to a tuple of string literals (``SQL = ("staging/trajectories",)``) and bound
-    nowhere else in the module (no second assignment, ``+=``, ``global`` rebinding, parameter or local of that
-    name), so that every use of the name in the module is that tuple."""
+    nowhere else in the module's scope (no second assignment, ``+=``, ``global`` rebinding in a function); a
+    use of the name counts as that tuple only where no local binding shadows it (:func:`_reads_module_name`)."""
     declared = {}
     for node in tree.body:
         if isinstance(node, ast.Assign) and len(node.targets) == 1:
@@ -128,29 +228,37 @@ def _declared_names(tree: ast.Module, bound: Counter[str]) -> dict[str, tuple[st
             target, value = node.target, node.value
         else:
             continue
-        if (isinstance(target, ast.Name) and bound[target.id] == 1 and isinstance(value, ast.Tuple)
+        if (isinstance(target, ast.Name) and len(_lines(bound, tree, target.id)) == 1
+                and isinstance(value, ast.Tuple)
                 and all(isinstance(e, ast.Constant) and isinstance(e.value, str) for e in value.elts)):
             declared[target.id] = tuple(e.value for e in value.elts)
     return declared
 
 
-def _loop_values(name: str, loops: list[ast.For], declared: dict[str, tuple[str, ...]],
-                 bound: Counter[str]) -> tuple[str, ...] | None:
+def _loop_values(name: str, loops: list[ast.For], declared: dict[str, tuple[str, ...]], chain: list[ast.AST],
+                 bound: Bindings) -> tuple[str, ...] | None:
     """The values the loop variable ``name`` takes in the innermost of ``loops`` (the ``for`` statements around
-    a call) that binds it: ``for name in DECLARED`` or ``for a, name in zip(A, DECLARED)``, where that loop is
-    the only binding of ``name`` in the module (the body cannot reassign it); None otherwise."""
-    if bound[name] != 1:
+    a call, in the call's own scope) that binds it: ``for name in DECLARED`` or ``for a, name in zip(A,
+    DECLARED)``, where that loop is the only binding of ``name`` in the scope (the body cannot reassign it) and
+    DECLARED and ``zip`` are the module's tuple and the builtin; None otherwise."""
+    if len(_lines(bound, chain[-1], name)) != 1:
         return None
+
+    def declared_tuple(node: ast.expr) -> tuple[str, ...] | None:
+        if isinstance(node, ast.Name) and _reads_module_name(node.id, chain, bound):
+            return declared.get(node.id)
+        return None
+
     for loop in reversed(loops):
         target, source = loop.target, loop.iter
         if isinstance(target, ast.Name) and target.id == name:
-            return declared.get(source.id) if isinstance(source, ast.Name) else None
+            return declared_tuple(source)
         if isinstance(target, ast.Tuple) and any(isinstance(e, ast.Name) and e.id == name for e in target.elts):
             at = next(i for i, e in enumerate(target.elts) if isinstance(e, ast.Name) and e.id == name)
             if (isinstance(source, ast.Call) and isinstance(source.func, ast.Name) and source.func.id == "zip"
-                    and bound["zip"] == 0 and len(source.args) == len(target.elts)
-                    and isinstance(source.args[at], ast.Name)):
-                return declared.get(source.args[at].id)
+                    and not any(_lines(bound, scope, "zip") for scope in chain)
+                    and len(source.args) == len(target.elts)):
+                return declared_tuple(source.args[at])
             return None
     return None
 
@@ -168,12 +276,15 @@ def _called_name(func: ast.expr) -> str | None:
 def loaded_sql(source: Path) -> set[str]:
     """The names of the SQL files ``source`` loads with ``sql_text(<name>)``. The name must be readable from
     the source: a string literal, ``DECLARED[<index>]`` of a module-level tuple of string literals, or the
-    variable of a ``for`` loop over such a tuple (also as one of ``zip``'s arguments), where the tuple and the
-    loop variable are each bound once in the whole module. Anything else is a :class:`SqlNameError` naming the
-    file and line, since the file it loads would version no step: a name built at run time, a loop variable or
-    tuple bound again (in the loop body, by ``+=``, by ``global`` in a function, by a parameter or local of the
-    same name), the loader passed as a value, imported or bound under another name, or named in a string
-    (``getattr(module, "sql_text")``)."""
+    variable of a ``for`` loop over such a tuple (also as one of ``zip``'s arguments), where the tuple is bound
+    once in the module's scope and the loop variable once in the scope of the loop and the call (the same
+    name elsewhere, a parameter of another function say, does not count). Anything else is a
+    :class:`SqlNameError` naming the file and line, since the file it loads would version no step: a name built
+    at run time, a loop variable or tuple bound again (in the loop body, by ``+=``, by ``global`` in a function,
+    shadowed by a parameter or local of the same name), the loader passed as a value, imported or bound under
+    another name, or looked up by its name as a string (``getattr(module, "sql_text")``); and anything that can
+    rebind the module's names unseen: ``from ... import *``, ``globals``, ``vars()``, ``setattr``/``delattr`` or
+    an attribute assignment on a module (an imported one, or ``sys.modules[...]``)."""
     if Path(source).parts[-2:] == LOADER_MODULE:
         return set()  # the loader's own module, which loads no SQL file
     key, tree = _source(source)
@@ -182,7 +293,13 @@ def loaded_sql(source: Path) -> set[str]:
     bound = _bindings(tree)
     declared = _declared_names(tree, bound)
     docstrings = _docstrings(tree)
+    modules = {alias.asname or alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
+               for alias in node.names}
     names: set[str] = set()
+
+    def a_module(node: ast.expr) -> bool:
+        return (isinstance(node, ast.Name) and node.id in modules) or (
+            isinstance(node, ast.Subscript) and ast.unparse(node.value) == "sys.modules")
 
     def fail(node: ast.AST, what: str) -> None:
         raise SqlNameError(
@@ -190,17 +307,32 @@ def loaded_sql(source: Path) -> set[str]:
             "tuple of string literals, or a for-loop variable over such a tuple, each bound once in the module, "
             "so that the step keys see the SQL file it loads (pipelines.versions)")
 
-    def visit(node: ast.AST, loops: list[ast.For]) -> None:
+    def bound_again(name: str, scope: ast.AST) -> str:
+        lines = _lines(bound, scope, name)
+        return f" ({name} is bound {len(lines)} times in its scope: lines {', '.join(map(str, lines))})" \
+            if len(lines) > 1 else ""
+
+    def visit(node: ast.AST, loops: list[ast.For], chain: list[ast.AST]) -> None:
         if isinstance(node, ast.ImportFrom):
             for alias in node.names:
                 if alias.name == SQL_LOADER and alias.asname not in (None, SQL_LOADER):
                     fail(node, f"{SQL_LOADER} imported as {alias.asname}")
+                if alias.name == "*":
+                    fail(node, f"from {'.' * node.level}{node.module or ''} import *: the names it binds "
+                               "(a declared tuple among them) cannot be read from the source")
+        if (isinstance(node, ast.Name) and node.id == "globals" and isinstance(node.ctx, ast.Load)) or (
+                isinstance(node, ast.Call) and _called_name(node.func) == "vars" and not node.args):
+            fail(node, f"{ast.unparse(node)}: the module's names can be rebound through it unseen")
+        if isinstance(node, ast.Call) and _called_name(node.func) in ("setattr", "delattr") and node.args \
+                and a_module(node.args[0]):
+            fail(node, f"{_called_name(node.func)}() on a module: its names can be rebound unseen")
+        if isinstance(node, ast.Attribute) and not isinstance(node.ctx, ast.Load) and a_module(node.value):
+            fail(node, f"{ast.unparse(node)} assigned: a module's names can be rebound unseen")
         if (isinstance(node, ast.Name) and node.id == SQL_LOADER and not isinstance(node.ctx, ast.Load)) or (
                 isinstance(node, ast.arg) and node.arg == SQL_LOADER) or (
                 isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and node.name == SQL_LOADER):
             fail(node, f"the name {SQL_LOADER} bound to something other than the loader")
-        if (isinstance(node, ast.Constant) and isinstance(node.value, str) and SQL_LOADER in node.value
-                and id(node) not in docstrings):
+        if isinstance(node, ast.Constant) and node.value == SQL_LOADER and id(node) not in docstrings:
             fail(node, f"a string naming {SQL_LOADER} (the loader looked up by name)")
         if isinstance(node, ast.Call) and _called_name(node.func) == SQL_LOADER:
             if len(node.args) != 1 or node.keywords:
@@ -210,25 +342,34 @@ def loaded_sql(source: Path) -> set[str]:
             if isinstance(arg, ast.Constant) and isinstance(arg.value, str):
                 names.add(arg.value)
             elif (isinstance(arg, ast.Subscript) and isinstance(arg.value, ast.Name) and arg.value.id in declared
+                  and _reads_module_name(arg.value.id, chain, bound)
                   and isinstance(arg.slice, ast.Constant) and isinstance(arg.slice.value, int)
                   and -len(declared[arg.value.id]) <= arg.slice.value < len(declared[arg.value.id])):
                 names.add(declared[arg.value.id][arg.slice.value])
-            elif isinstance(arg, ast.Name) and (values := _loop_values(arg.id, loops, declared, bound)) is not None:
+            elif isinstance(arg, ast.Name) and (
+                    values := _loop_values(arg.id, loops, declared, chain, bound)) is not None:
                 names.update(values)
             else:
-                fail(node, f"{SQL_LOADER}({ast.unparse(arg)}): a file name the source does not spell out")
+                why = ""
+                if isinstance(arg, ast.Name):
+                    why = bound_again(arg.id, chain[-1])
+                elif isinstance(arg, ast.Subscript) and isinstance(arg.value, ast.Name):
+                    why = bound_again(arg.value.id, tree)
+                fail(node, f"{SQL_LOADER}({ast.unparse(arg)}): a file name the source does not spell out{why}")
             for child in ast.iter_child_nodes(node):
                 if child is not node.func:
-                    visit(child, loops)
+                    visit(child, loops, chain)
             return
         if (isinstance(node, ast.Name) and node.id == SQL_LOADER and isinstance(node.ctx, ast.Load)) or (
                 isinstance(node, ast.Attribute) and node.attr == SQL_LOADER):
             fail(node, f"{SQL_LOADER} used as a value, not called")
+        if isinstance(node, _SCOPES):  # a loop outside a function or comprehension is not its loop
+            loops, chain = [], [*chain, node]
         inner = [*loops, node] if isinstance(node, ast.For) else loops
         for child in ast.iter_child_nodes(node):
-            visit(child, inner)
+            visit(child, inner, chain)
 
-    visit(tree, [])
+    visit(tree, [], [tree])
     _LOADED[key] = frozenset(names)
     return names
 

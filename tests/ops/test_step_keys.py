@@ -200,6 +200,14 @@ PLANTED = {
     "the loader looked up by its name": (
         'import pipelines.versions\n\n\ndef planted():\n    return getattr(pipelines.versions, "sql_text")("raw/rejects")\n', 5),
     "the loader's name rebound": ('def sql_text(name):\n    return name\n', 1),
+    # review s18 item 5: each of these used to be read as loading raw/rejects alone
+    "a tuple rebound through globals()": (
+        'PLANTED = ("raw/rejects",)\n\n\ndef rebind():\n    globals()["PLANTED"] = ("raw/trajectories",)\n', 5),
+    "a tuple rebound by setattr on the module": (
+        'import sys\nPLANTED = ("raw/rejects",)\nsetattr(sys.modules[__name__], "PLANTED", ("raw/trajectories",))\n', 3),
+    "a star import": ('from pipelines.config import *\n', 1),
+    "a loop variable bound again in its function": (
+        'PLANTED = ("raw/rejects",)\n\n\ndef planted(name):\n    for name in PLANTED:\n        sql_text(name)\n', 6),
 }
 
 
@@ -223,5 +231,13 @@ def test_the_names_sql_text_takes_are_read_from_the_source_and_every_module_spel
                       '    for name in MORE:\n        sql_text(name)\n'
                       '    for table, sql in zip(TABLES, SQL):\n        versions.sql_text(sql)\n')
     assert loaded_sql(module) == {"c/four", "a/two", "b/three", "a/one"}
+    # the same name bound in another scope does not count (review s18 item 5: these were refused)
+    module.write_text('A = ("a/one",)\nB = ("b/two",)\n\n\ndef f():\n    for name in A:\n        sql_text(name)\n\n\n'
+                      'def g(name):\n    for name2 in B:\n        sql_text(name2)\n    return name\n\n\n'
+                      'def h():\n    for name in B:\n        sql_text(name)\n    raise ValueError("sql_text takes a name")\n')
+    assert loaded_sql(module) == {"a/one", "b/two"}
+    module.write_text('A = ("a/one",)\n\n\ndef f(name):\n    for name in A:\n        sql_text(name)\n')
+    with pytest.raises(SqlNameError, match=r"m.py:6: sql_text\(name\): .* \(name is bound 2 times in its scope: lines 4, 5\)"):
+        loaded_sql(module)
     for path in sorted((REPO / "pipelines").rglob("*.py")) + sorted((REPO / "schemas").rglob("*.py")):
         loaded_sql(path)  # SqlNameError, naming the file and line, for a call whose file name cannot be read
