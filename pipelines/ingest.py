@@ -39,7 +39,7 @@ from pipelines.rawfolder import (
 from pipelines.report import StageReport
 from pipelines.stages.common import connect, sql_text
 from pipelines.versions import code_files, code_hash
-from schemas.headers import MAX_START_DISTANCE_MS, NOMINAL_START, NOMINAL_START_MS, PDT as _PDT
+from schemas.headers import MAX_START_DISTANCE_MS, NOMINAL_START, NOMINAL_START_MS, PDT, nearest_period
 from schemas.raw import (
     DATASETS,
     FREEWAY_LOCATIONS,
@@ -202,9 +202,9 @@ def _assign_periods(rows: pl.DataFrame, name: str) -> pl.DataFrame:
     owners: dict[int, list[str]] = {}
     for loc, period_no, first, n in periods.iter_rows():  # a handful of periods, not rows
         candidates = [ds for ds, (l, _, _) in DATASETS.items() if l == loc]
-        ds = min(candidates, key=lambda d: abs(first - NOMINAL_START_MS[d]))
-        first_at = datetime.fromtimestamp(first / 1000, _PDT).strftime("%Y-%m-%d %H:%M:%S PDT")
-        if abs(first - NOMINAL_START_MS[ds]) > MAX_START_DISTANCE_MS:
+        ds = nearest_period(first, candidates)
+        first_at = datetime.fromtimestamp(first / 1000, PDT).strftime("%Y-%m-%d %H:%M:%S PDT")
+        if ds is None:
             starts = ", ".join(NOMINAL_START[d].strftime("%Y-%m-%d %H:%M PDT") for d in candidates)
             raise IngestError(
                 f"{name}: a {loc} period ({n:,} rows) starts at Global_Time {first} ({first_at}), more than "

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-
 from schemas.headers import (
     DATAGOV_HEADER, DATASETS, FHWA_HEADER, LAYOUTS, MAX_START_DISTANCE_MS, NOMINAL_START, NOMINAL_START_MS, PDT,
+    nearest_period,
 )
 
 HEAD_BYTES = 64 * 1024
@@ -233,16 +233,23 @@ def check_period(name: str, head: bytes, layout: Layout) -> int:
     if first is None:
         return ds
     line, ms = first
-    nearest = min(DATASETS, key=lambda d: abs(ms - NOMINAL_START_MS[d]))
-    if nearest == ds and abs(ms - NOMINAL_START_MS[ds]) <= MAX_START_DISTANCE_MS:
+    nearest = nearest_period(ms)
+    if nearest == ds:
         return ds
     at = datetime.fromtimestamp(ms / 1000, PDT).strftime("%Y-%m-%d %H:%M:%S PDT")
-    if abs(ms - NOMINAL_START_MS[nearest]) <= MAX_START_DISTANCE_MS:
+    limit = MAX_START_DISTANCE_MS // 60_000
+    if nearest is not None:
         found = f"the start of {_period(nearest)}: the file is that period's, under another name"
         fix = f"rename it to {DATASETS[nearest][2]}"
+    elif 0 < ms - NOMINAL_START_MS[ds] < 15 * 60_000:  # inside its own 15 minutes, far from their start
+        found = (f"{(ms - NOMINAL_START_MS[ds]) / 60_000:.1f} min after the start of {_period(ds)}, more than "
+                 f"{limit} min: the file looks cut from its period")
+        fix = ("only whole FHWA files are accepted (a file cut to a later part of its period is refused): put "
+               "the whole download of that period there under its name")
     else:
-        found = f"more than {MAX_START_DISTANCE_MS // 60_000} min from the start of every NGSIM period"
-        fix = "put the FHWA file of that period there under its download name"
+        found = f"more than {limit} min from the start of every NGSIM period"
+        fix = ("put the FHWA file of that period there, whole and under its download name (only whole files are "
+               "accepted)")
     raise IngestError(
         f"{name}: line {line}, column Global_Time: its rows start at {at} (Global_Time {ms}), {found}; its name says "
         f"{_period(ds)}, so its rows would be published as that dataset: {fix}"

@@ -5,6 +5,7 @@ recognises the files before it starts anything, pipelines.rawfolder). schemas.ra
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from datetime import datetime, timedelta, timezone
 
 # The 18 FHWA columns in file order (SOURCES.md); names in the FHWA .csv header spelling.
@@ -51,3 +52,10 @@ NOMINAL_START_MS = {k: int(v.timestamp() * 1000) for k, v in NOMINAL_START.items
 MAX_START_DISTANCE_MS = 10 * 60_000
 """A period must start within this of its nominal start (the real ones start 20-70 s off): a period of the
 combined CSV (pipelines.ingest), the first rows of an FHWA file (pipelines.rawfolder)."""
+
+
+def nearest_period(ms: int, candidates: Iterable[int] = DATASETS) -> int | None:
+    """The dataset among ``candidates`` whose nominal start is nearest to ``ms`` (Global_Time, ms since 1970),
+    or None when even that one starts more than :data:`MAX_START_DISTANCE_MS` away."""
+    ds = min(candidates, key=lambda d: abs(ms - NOMINAL_START_MS[d]))
+    return ds if abs(ms - NOMINAL_START_MS[ds]) <= MAX_START_DISTANCE_MS else None

@@ -6,8 +6,9 @@
 -- Each column's compression is the one DuckDB chooses for it at full scale anyway (pragma storage_info: ALP for
 -- the measured doubles, RLE for ids, classes, lanes and sizes, bit-packing for frames, times and lines; the
 -- constant and all-NULL columns and the file names left to DuckDB); naming it spares the analysis of the other
--- methods (raw insert of 10 M rows 10.0 -> 8.5 cpu-s, same content). A segment whose values are all one is still
--- stored as a constant.
+-- methods (the raw insert of the 10 M parsed full-scale rows: 10.2-10.4 -> 9.1-9.7 cpu-s, interleaved A/B runs
+-- under nice 19 at load 15-17, commit 06bd94e; same content). A segment whose values are all one is still stored as
+-- a constant.
 
 create schema if not exists raw;
 

@@ -39,6 +39,16 @@ def test_an_fhwa_csv_under_another_name_and_a_time_far_from_every_period_are_ref
         raw_layouts([path])
 
 
+def test_a_file_cut_from_its_period_is_refused_as_one_not_whole(tmp_path):
+    rows = sample_rows(4)
+    for r in rows:
+        r["global_time"] += 12 * 60_000  # its rows start 12 min into 16:00-16:15
+    path = write_txt(tmp_path / download_name(4), rows)
+    with pytest.raises(IngestError, match=r"12\.\d min after the start of i-80 0400-0415 .*, more than 10 min: the "
+                                          r"file looks cut from its period; .*only whole FHWA files are accepted"):
+        raw_layouts([path])
+
+
 def test_a_renamed_file_is_refused_and_a_value_out_of_bounds_is_left_to_the_parser(tmp_path):
     path = write_txt(tmp_path / "us101-morning.txt", sample_rows(1))
     with pytest.raises(IngestError, match="us101-morning.txt: an FHWA-layout file must carry its download name"):

@@ -9,8 +9,8 @@ import pytest
 from pipelines.config import EtlConfig
 from pipelines.stages import s2_features_maneuvers, s4_splits_vehicles
 from pipelines.stages.common import StageError, validate
-from schemas.features import ManeuverLabels, NeighbourGrid
-from schemas.splits import SplitSamples, VehicleSplit, vehicles_in_one_split
+from schemas.features import ManeuverLabels, NeighbourGrid, grid_ids_present
+from schemas.splits import GRID_COLUMNS, SplitSamples, VehicleSplit, vehicles_in_one_split
 from schemas.staging import KEY_MAP_MAX, StagedTrajectory, check_row_key_unique
 from tests.stages.helpers import run_stages
 from tests.stages.scenarios import random_traffic
@@ -128,9 +128,6 @@ def test_duplicated_row_key_rejected(tables):
 
 
 def test_grid_presence_check_on_sparse_ids_uses_the_sorted_lookup():
-    from schemas.features import grid_ids_present
-    from schemas.splits import GRID_COLUMNS
-
     base = {"dataset_id": pl.Series([1, 1], dtype=pl.Int8), "vehicle_id": pl.Series([7, 1_500_000_000], dtype=pl.Int32),
             "frame_id": pl.Series([3, 3], dtype=pl.Int32), "line_number": pl.Series([1, 2], dtype=pl.Int32)}
     grid = {c: pl.Series([0, 0], dtype=pl.Int32) for c in GRID_COLUMNS}
@@ -143,9 +140,6 @@ def test_grid_presence_check_on_sparse_ids_uses_the_sorted_lookup():
 def test_grid_presence_map_rejects_an_id_of_another_frame_or_no_vehicle():
     """The presence-map path (dense ids) at its edges: the largest id in the last frame passes; the same id one
     frame earlier, where that vehicle has no row, fails; so does an id no vehicle carries, the largest of all."""
-    from schemas.features import grid_ids_present
-    from schemas.splits import GRID_COLUMNS
-
     base = {"dataset_id": pl.Series([2, 2, 2], dtype=pl.Int8), "vehicle_id": pl.Series([1, 2, 9], dtype=pl.Int32),
             "frame_id": pl.Series([5, 6, 6], dtype=pl.Int32), "line_number": pl.Series([1, 2, 3], dtype=pl.Int32)}
     grid = {c: pl.Series([0, 0, 0], dtype=pl.Int32) for c in GRID_COLUMNS}
