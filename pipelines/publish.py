@@ -242,7 +242,9 @@ def _write_split_files(con: duckdb.DuckDBPyConnection, staged: Path, wanted: set
 def _staged_folder(warehouse: Warehouse, version: str) -> Path:
     """An empty ``.build/splits-<version>`` to write a split version into."""
     staged = warehouse.build_dir / f"splits-{version}"
-    if staged.exists():
+    if staged.is_symlink() or staged.is_file():
+        staged.unlink()
+    elif staged.exists():
         shutil.rmtree(staged)
     staged.mkdir(parents=True)
     return staged

@@ -212,7 +212,10 @@ class Warehouse:
         if not target.exists():
             os.replace(staged, target)
         elif exchange(staged, target):  # the same version written again (damaged splits): swapped in one step
-            shutil.rmtree(staged, ignore_errors=True)  # now the old folder
+            if Path(staged).is_symlink():  # the old "folder" was a symbolic link: removed, never followed
+                Path(staged).unlink()
+            else:
+                shutil.rmtree(staged, ignore_errors=True)  # now the old folder
         else:  # no atomic exchange here: the old folder leaves, the new one comes, the old one back on failure
             replaced = self.build_dir / f"{Path(staged).name}.replaced.{uuid.uuid4().hex[:8]}"
             os.replace(target, replaced)
@@ -242,7 +245,7 @@ class Warehouse:
         """Removes split folders left in :attr:`build_dir` by a crashed publish (``splits-*``: staged or replaced
         ones); the caller holds the writer lock of ngsim.duckdb."""
         for p in self.build_dir.glob("splits-*"):
-            if p.is_dir():
+            if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p, ignore_errors=True)
             else:
                 p.unlink(missing_ok=True)

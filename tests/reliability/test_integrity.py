@@ -413,6 +413,29 @@ def test_a_repair_shares_no_inode_with_a_file_outside_the_version_folder(warehou
 
 
 @pytest.mark.slow
+def test_a_version_folder_that_is_a_symlink_is_published_again_and_the_link_removed_not_followed(
+        warehouse_copy, sim_raw, code_root, tmp_path):
+    """splits/<v> a symbolic link to a copy outside the warehouse: damage ("not a folder"); the re-run publishes
+    the version as a real folder, removes the link without touching the outside copy, and leaves nothing in
+    .build/, so a later repair works (before: the link was swapped into .build/ and the next repair stopped with
+    "Cannot call rmtree on a symbolic link")."""
+    wh = Warehouse(warehouse_copy)
+    folder = wh.current_splits()
+    outside = tmp_path / "outside-version"
+    shutil.move(folder, outside)
+    folder.symlink_to(outside)
+    assert verify_splits(folder) == [f"{folder} is not a folder (a symbolic link)"]
+    kept = tree_hashes(outside)
+    run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    assert not folder.is_symlink() and verify_warehouse(warehouse_copy).ok
+    assert tree_hashes(outside) == kept
+    assert [p.name for p in wh.build_dir.iterdir() if not p.name.endswith(".lock")] == []
+    _flip_byte(folder / "val" / "tracks.parquet", 200)
+    run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    assert verify_warehouse(warehouse_copy).ok
+
+
+@pytest.mark.slow
 def test_a_file_written_again_that_is_not_the_recorded_one_has_the_version_published_whole(
         warehouse_copy, built_warehouse, sim_raw, code_root, monkeypatch):
     """When the file written again differs from the manifest's checksum (here: other row groups), nothing of
