@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from schemas.headers import (
-    DATAGOV_HEADER, DATASETS, FHWA_HEADER, LAYOUTS, MAX_START_DISTANCE_MS, NOMINAL_START, NOMINAL_START_MS, PDT,
+    DATAGOV_HEADER, DATASETS, FHWA_HEADER, LAYOUTS, NOMINAL_START, NOMINAL_START_MS, PDT,
     nearest_period,
 )
 
@@ -190,11 +190,12 @@ PLAUSIBLE_MS = 86_400_000
 names the line and column), not read as the time a file starts."""
 
 
-def first_recorded(head: bytes, layout: Layout) -> tuple[int, int] | None:
-    """(line number, Global_Time in ms) of the earliest Global_Time among the data lines of an FHWA-layout file's
-    ``head`` (:func:`layout_head`), ignoring lines that do not parse and times no NGSIM period is near; None when
-    there is none. An FHWA file lists its rows by Vehicle_ID, and its first vehicles are recorded from the start."""
-    at = layout.columns.index("global_time")
+def time_base(head: bytes, layout: Layout) -> tuple[int, int] | None:
+    """(line number, time base in ms) of an FHWA-layout file's ``head`` (:func:`layout_head`): the smallest
+    ``Global_Time - 100 * Frame_ID`` among its data lines, which is the Global_Time of the period's frame 0 and the
+    same on every row of a period, wherever the file is cut (real I-80 4:00: frame 12 at 1113433136100, so
+    15:58:54.9 PDT). Lines that do not parse and bases no NGSIM period is near are ignored; None when none is left."""
+    at_time, at_frame = layout.columns.index("global_time"), layout.columns.index("frame_id")
     lines = head.split(b"\n")
     if len(lines) > 1:
         lines = lines[:-1]  # the last piece may be cut mid-line
@@ -209,13 +210,13 @@ def first_recorded(head: bytes, layout: Layout) -> tuple[int, int] | None:
             continue
         fields = text.split(",") if layout.name == "fhwa-csv" else text.split()
         try:
-            ms = int(float(fields[at].strip().strip('"')))
+            base = int(float(fields[at_time].strip().strip('"'))) - 100 * int(float(fields[at_frame].strip().strip('"')))
         except (IndexError, ValueError, OverflowError):
             continue
-        if min(abs(ms - start) for start in NOMINAL_START_MS.values()) > PLAUSIBLE_MS:
+        if min(abs(base - start) for start in NOMINAL_START_MS.values()) > PLAUSIBLE_MS:
             continue
-        if earliest is None or ms < earliest[1]:
-            earliest = (number, ms)
+        if earliest is None or base < earliest[1]:
+            earliest = (number, base)
     return earliest
 
 
@@ -225,34 +226,24 @@ def _period(ds: int) -> str:
 
 
 def check_period(name: str, head: bytes, layout: Layout) -> int:
-    """The dataset an FHWA-layout file ``name`` holds (:func:`dataset_for_name`), checked against the time its
-    first rows were recorded (:func:`first_recorded`): IngestError naming the file, the line and the period the
-    rows belong to when that is not the one its name says."""
+    """The dataset an FHWA-layout file ``name`` holds (:func:`dataset_for_name`), checked against its rows' time
+    base (:func:`time_base`): IngestError naming the file, the line and the period the rows belong to when the base
+    is within ``schemas.headers.MAX_START_DISTANCE_MS`` of another period's start and nearer to it than to the named one's. A
+    base far from every period's start (a time base of one's own) is taken by its name, as the ingest always did."""
     ds = dataset_for_name(name)
-    first = first_recorded(head, layout)
+    first = time_base(head, layout)
     if first is None:
         return ds
     line, ms = first
     nearest = nearest_period(ms)
-    if nearest == ds:
+    if nearest is None or nearest == ds:
         return ds
     at = datetime.fromtimestamp(ms / 1000, PDT).strftime("%Y-%m-%d %H:%M:%S PDT")
-    limit = MAX_START_DISTANCE_MS // 60_000
-    if nearest is not None:
-        found = f"the start of {_period(nearest)}: the file is that period's, under another name"
-        fix = f"rename it to {DATASETS[nearest][2]}"
-    elif 0 < ms - NOMINAL_START_MS[ds] < 15 * 60_000:  # inside its own 15 minutes, far from their start
-        found = (f"{(ms - NOMINAL_START_MS[ds]) / 60_000:.1f} min after the start of {_period(ds)}, more than "
-                 f"{limit} min: the file looks cut from its period")
-        fix = ("only whole FHWA files are accepted (a file cut to a later part of its period is refused): put "
-               "the whole download of that period there under its name")
-    else:
-        found = f"more than {limit} min from the start of every NGSIM period"
-        fix = ("put the FHWA file of that period there, whole and under its download name (only whole files are "
-               "accepted)")
     raise IngestError(
-        f"{name}: line {line}, column Global_Time: its rows start at {at} (Global_Time {ms}), {found}; its name says "
-        f"{_period(ds)}, so its rows would be published as that dataset: {fix}"
+        f"{name}: line {line}, columns Global_Time and Frame_ID: its rows' period starts at {at} (Global_Time - "
+        f"100 * Frame_ID = {ms}), the start of {_period(nearest)}: the file is that period's, under another name; "
+        f"its name says {_period(ds)}, so its rows would be published as that dataset: rename it to "
+        f"{DATASETS[nearest][2]}"
     )
 
 

@@ -51,7 +51,8 @@ NOMINAL_START: dict[int, datetime] = {
 NOMINAL_START_MS = {k: int(v.timestamp() * 1000) for k, v in NOMINAL_START.items()}
 MAX_START_DISTANCE_MS = 10 * 60_000
 """A period must start within this of its nominal start (the real ones start 20-70 s off): a period of the
-combined CSV (pipelines.ingest), the first rows of an FHWA file (pipelines.rawfolder)."""
+combined CSV (pipelines.ingest); an FHWA file's time base is refused as misnamed only within this of another period's
+start (pipelines.rawfolder)."""
 
 
 def nearest_period(ms: int, candidates: Iterable[int] = DATASETS) -> int | None:

@@ -114,7 +114,8 @@ def test_an_fhwa_file_under_another_periods_name_is_named_and_no_server_is_start
     res = _run(["etl", "--raw", str(raw), "--warehouse", str(tmp_path / "wh")], ops_env(None, tmp_path / "home"))
     assert res.returncode == 1
     err = res.stderr.replace("\n", "")
-    assert f"{download_name(4)}: line 1, column Global_Time: its rows start at 2005-06-15 07:50:30 PDT" in err, err
+    assert (f"{download_name(4)}: line 1, columns Global_Time and Frame_ID: its rows' period starts at 2005-06-15 "
+            "07:50:29 PDT") in err, err
     assert f"rename it to {download_name(1)}" in err
     assert res.stderr.count("error:") == 1 and "Traceback" not in res.stderr
     assert "Prefect server" not in res.stderr
