@@ -191,9 +191,8 @@ def verify_splits(folder: Path, manifest: dict | None = None) -> list[str]:
     problems = list(not_folders.values())
     expected = manifest.get("checksums", {}).get("files")
     if expected is None:  # an older manifest: the files' presence only
-        return problems + [f"{folder / split / name} is missing" for split in SPLITS if split not in not_folders
-                           for name in ("samples.parquet", "tracks.parquet", "vehicles.parquet")
-                           if not (folder / split / name).is_file()]
+        return problems + [f"{folder / rel} is missing" for rel in SPLIT_FILES
+                           if Path(rel).parts[0] not in not_folders and not (folder / rel).is_file()]
     problems += [why for rel, want in sorted(expected.items())
                  if Path(rel).parts[0] not in not_folders and (why := file_problem(folder / rel, want))]
     for path in sorted(folder.rglob("*.parquet")):

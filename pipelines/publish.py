@@ -30,7 +30,7 @@ from pipelines.stages.common import StageError, Timer, connect, read_in_order, r
 from schemas.splits import (
     SAMPLE_COLUMNS, TRACK_COLUMNS, VEHICLE_COLUMNS, SplitSamples, SplitTrack, SplitVehicle, vehicles_in_one_split,
 )
-from schemas.warehouse import SPLIT_FILES, SPLITS, Warehouse
+from schemas.warehouse import SPLIT_FILES, SPLITS, Warehouse, remove_path
 
 PUBLISH_SQL = ("splits/tracks",)
 """The SQL the publisher runs: the splits.tracks view left for SQL inspection."""
@@ -242,10 +242,7 @@ def _write_split_files(con: duckdb.DuckDBPyConnection, staged: Path, wanted: set
 def _staged_folder(warehouse: Warehouse, version: str) -> Path:
     """An empty ``.build/splits-<version>`` to write a split version into."""
     staged = warehouse.build_dir / f"splits-{version}"
-    if staged.is_symlink() or staged.is_file():
-        staged.unlink()
-    elif staged.exists():
-        shutil.rmtree(staged)
+    remove_path(staged)
     staged.mkdir(parents=True)
     return staged
 

@@ -212,10 +212,7 @@ class Warehouse:
         if not target.exists():
             os.replace(staged, target)
         elif exchange(staged, target):  # the same version written again (damaged splits): swapped in one step
-            if Path(staged).is_symlink():  # the old "folder" was a symbolic link: removed, never followed
-                Path(staged).unlink()
-            else:
-                shutil.rmtree(staged, ignore_errors=True)  # now the old folder
+            remove_path(Path(staged), ignore_errors=True)  # now the old folder (a symbolic link: never followed)
         else:  # no atomic exchange here: the old folder leaves, the new one comes, the old one back on failure
             replaced = self.build_dir / f"{Path(staged).name}.replaced.{uuid.uuid4().hex[:8]}"
             os.replace(target, replaced)
@@ -245,10 +242,7 @@ class Warehouse:
         """Removes split folders left in :attr:`build_dir` by a crashed publish (``splits-*``: staged or replaced
         ones); the caller holds the writer lock of ngsim.duckdb."""
         for p in self.build_dir.glob("splits-*"):
-            if p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p, ignore_errors=True)
-            else:
-                p.unlink(missing_ok=True)
+            remove_path(p, ignore_errors=True)
 
 
 _AT_FDCWD = -100
@@ -269,6 +263,15 @@ def exchange(a: Path, b: Path) -> bool:
     if code in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
         return False
     raise OSError(code, os.strerror(code), str(b))
+
+
+def remove_path(path: Path, ignore_errors: bool = False) -> None:
+    """Removes whatever is at ``path`` without following a symbolic link: a link or a file is unlinked, a real
+    folder removed with its contents (errors ignored when ``ignore_errors``); nothing there is fine."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=ignore_errors)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def create_database(path: Path) -> None:
