@@ -21,7 +21,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, NamedTuple
 
 import numpy as np
 import polars as pl
@@ -52,6 +52,10 @@ MAX_ELEMENT_BYTES = 2**32 - 1  # byte counts in element tags are uint32
 ZLIB_LEVEL = 1
 """zlib's fastest level, not scipy's default 6: on the full-scale splits it compressed traj 1.9x faster into
 files ~10 % larger, and the float track coordinates 3x faster and slightly smaller."""
+HUFFMAN_COLUMNS = ("local_x", "local_y")
+"""The traj columns deflated Huffman-only (:class:`HuffmanOnly`): the measured coordinates, noisy float32 bits in
+which string matching finds little. Every other column (ids, frames, lanes, labels, the mostly-zero grid ids)
+shrinks 5-60x by string matching at level 1 and is cheap to match."""
 MAT_HEADER_BYTES = 128
 MAT_TEXT_BYTES = 116  # the descriptive text at the start of the header
 BATCH_ROWS = 1 << 20  # rows per Parquet read: 4 MB of float32, reused pages instead of a fresh column each time
@@ -127,10 +131,30 @@ def read_column(samples: pq.ParquetFile, name: str) -> Iterator[np.ndarray]:
         yield batch.column(0).to_numpy(zero_copy_only=False).astype("<f4", copy=False)
 
 
-def traj_chunks(samples: pq.ParquetFile) -> Iterator[np.ndarray]:
-    """The ``traj`` matrix in column-major order (MATLAB's), as consecutive float32 chunks."""
+class HuffmanOnly(NamedTuple):
+    """A chunk deflated with zlib's ``Z_HUFFMAN_ONLY`` strategy (Huffman codes, no string matching) instead of
+    level 1; it inflates to the same bytes. For float32 coordinates, whose low mantissa bits are noise, string
+    matching costs more than it saves. Measured on the full-scale test split (nice 19, one thread):
+    local_x+local_y 0.35 -> 0.15 cpu-s for 12.2 -> 14.2 MB, the tracks element 0.56 -> 0.27 cpu-s for 18.7 ->
+    22.2 MB."""
+
+    data: bytes | np.ndarray
+
+
+Chunk = bytes | np.ndarray | HuffmanOnly
+"""A piece of a variable's bytes, deflated as a block of its own (:func:`deflate_stream`)."""
+
+
+def _chunk_data(chunk: Chunk) -> bytes | np.ndarray:
+    return chunk.data if isinstance(chunk, HuffmanOnly) else chunk
+
+
+def traj_chunks(samples: pq.ParquetFile) -> Iterator[Chunk]:
+    """The ``traj`` matrix in column-major order (MATLAB's), as consecutive float32 chunks; those of
+    :data:`HUFFMAN_COLUMNS` marked :class:`HuffmanOnly`."""
     for name in SAMPLE_COLUMNS:
-        yield from read_column(samples, name)
+        for chunk in read_column(samples, name):
+            yield HuffmanOnly(chunk) if name in HUFFMAN_COLUMNS else chunk
 
 
 COMPRESS_THREADS = 2
@@ -139,24 +163,27 @@ COMPRESS_AHEAD = 4
 """Blocks read ahead of the writer: bounds the memory to a few blocks."""
 
 
-def _deflate_block(block: bytes | np.ndarray) -> bytes:
+def _deflate_block(block: bytes | np.ndarray, strategy: int = zlib.Z_DEFAULT_STRATEGY) -> bytes:
     """One block as raw deflate ended by a sync flush: it ends on a byte boundary, so blocks deflated apart
-    concatenate into one valid deflate stream (pigz's method)."""
-    zipper = zlib.compressobj(ZLIB_LEVEL, zlib.DEFLATED, -zlib.MAX_WBITS)
+    (each with its own strategy) concatenate into one valid deflate stream (pigz's method)."""
+    zipper = zlib.compressobj(ZLIB_LEVEL, zlib.DEFLATED, -zlib.MAX_WBITS, zlib.DEF_MEM_LEVEL, strategy)
     return zipper.compress(block) + zipper.flush(zlib.Z_SYNC_FLUSH)
 
 
-def deflate_stream(chunks: Iterator[bytes | np.ndarray]) -> Iterator[bytes]:
+def deflate_stream(chunks: Iterator[Chunk]) -> Iterator[bytes]:
     """The zlib stream (RFC 1950) of the concatenated ``chunks``, each deflated as a block of its own on
-    :data:`COMPRESS_THREADS` threads: zlib's header, the blocks in order, an empty final block and the adler32
-    of all the data. It inflates to exactly the concatenated chunks."""
+    :data:`COMPRESS_THREADS` threads (at level 1, or Huffman-only when marked :class:`HuffmanOnly`): zlib's
+    header, the blocks in order, an empty final block and the adler32 of all the data. It inflates to exactly
+    the concatenated chunks."""
     yield zlib.compressobj(ZLIB_LEVEL).flush()[:2]  # the header zlib writes at this level
     adler = zlib.adler32(b"")
     with ThreadPoolExecutor(max_workers=COMPRESS_THREADS) as pool:
         pending: deque[Future] = deque()
         for chunk in chunks:
-            adler = zlib.adler32(chunk, adler)
-            pending.append(pool.submit(_deflate_block, chunk))
+            data = _chunk_data(chunk)
+            adler = zlib.adler32(data, adler)
+            strategy = zlib.Z_HUFFMAN_ONLY if isinstance(chunk, HuffmanOnly) else zlib.Z_DEFAULT_STRATEGY
+            pending.append(pool.submit(_deflate_block, data, strategy))
             if len(pending) >= COMPRESS_AHEAD:
                 yield pending.popleft().result()
         while pending:
@@ -165,7 +192,7 @@ def deflate_stream(chunks: Iterator[bytes | np.ndarray]) -> Iterator[bytes]:
     yield struct.pack(">I", adler)
 
 
-def write_compressed(fh: BinaryIO, chunks: Iterator[bytes | np.ndarray], what: str) -> int:
+def write_compressed(fh: BinaryIO, chunks: Iterator[Chunk], what: str) -> int:
     """Appends one miCOMPRESSED element holding the concatenated ``chunks`` (a whole miMATRIX element) at the
     end of ``fh``; returns the uncompressed byte count."""
     tag_pos = fh.tell()
@@ -173,10 +200,10 @@ def write_compressed(fh: BinaryIO, chunks: Iterator[bytes | np.ndarray], what: s
     fh.write(_tag(MI_COMPRESSED, 0))
     written = 0
 
-    def counted() -> Iterator[bytes | np.ndarray]:
+    def counted() -> Iterator[Chunk]:
         nonlocal written
         for chunk in chunks:
-            written += memoryview(chunk).nbytes
+            written += memoryview(_chunk_data(chunk)).nbytes
             yield chunk
 
     for piece in deflate_stream(counted()):
@@ -199,7 +226,7 @@ def write_traj(fh: BinaryIO, split: str, samples: pq.ParquetFile) -> None:
     head = _tag(MI_MATRIX, traj_element_bytes(rows)) + _traj_subelements(rows)
     nbytes = _traj_data_bytes(rows)
 
-    def chunks() -> Iterator[bytes | np.ndarray]:
+    def chunks() -> Iterator[Chunk]:
         yield head
         yield from traj_chunks(samples)
         yield _padding(nbytes)
@@ -213,12 +240,12 @@ def write_traj(fh: BinaryIO, split: str, samples: pq.ParquetFile) -> None:
 # -- files ----------------------------------------------------------------------------------------------------
 def encode_tracks(tracks: np.ndarray) -> bytes:
     """``tracks`` as one miCOMPRESSED element: scipy encodes the cell array uncompressed (fast), and it is
-    compressed here at :data:`ZLIB_LEVEL`."""
+    deflated here Huffman-only (:class:`HuffmanOnly`: frames and coordinates interleaved, as float32)."""
     encoded = io.BytesIO()
     scipy.io.savemat(encoded, {"tracks": tracks}, do_compression=False, oned_as="column")
     view = encoded.getbuffer()
     element = io.BytesIO()
-    write_compressed(element, iter([view[MAT_HEADER_BYTES:]]), "tracks")
+    write_compressed(element, iter([HuffmanOnly(view[MAT_HEADER_BYTES:])]), "tracks")
     del view
     return element.getvalue()
 

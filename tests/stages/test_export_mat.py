@@ -8,6 +8,7 @@ import zlib
 
 import numpy as np
 import polars as pl
+import pyarrow.parquet as pq
 import pytest
 import scipy.io
 
@@ -147,3 +148,23 @@ def test_blocks_deflated_on_threads_inflate_to_the_concatenated_chunks():
     stream = b"".join(export_mat.deflate_stream(iter(chunks)))
     assert zlib.decompress(stream) == b"".join(bytes(memoryview(c)) for c in chunks)  # checks the adler32 too
     assert zlib.decompress(b"".join(export_mat.deflate_stream(iter([])))) == b""
+
+
+def test_chunks_marked_huffman_only_inflate_to_the_same_bytes_and_are_not_string_matched():
+    rng = np.random.default_rng(1)
+    zeros = np.zeros(100_000, "<f4")  # 400 kB that string matching shrinks to almost nothing
+    chunks = [b"head", export_mat.HuffmanOnly(rng.normal(size=50_000).astype("<f4")), zeros,
+              export_mat.HuffmanOnly(zeros), export_mat.HuffmanOnly(b"")]
+    stream = b"".join(export_mat.deflate_stream(iter(chunks)))
+    assert zlib.decompress(stream) == b"".join(bytes(memoryview(export_mat._chunk_data(c))) for c in chunks)
+    # Huffman codes spend at least one bit per byte; level 1 codes the zeros as a few long matches
+    huffman = b"".join(export_mat.deflate_stream(iter([export_mat.HuffmanOnly(zeros)])))
+    matched = b"".join(export_mat.deflate_stream(iter([zeros])))
+    assert len(huffman) >= zeros.nbytes // 8 > 20 * len(matched)
+
+
+def test_only_the_coordinates_of_traj_are_huffman_coded(tmp_path):
+    source = tmp_path / "samples.parquet"
+    _samples(3000).write_parquet(source, row_group_size=1000)
+    marked = [isinstance(c, export_mat.HuffmanOnly) for c in export_mat.traj_chunks(pq.ParquetFile(source))]
+    assert marked == [name in ("local_x", "local_y") for name in SAMPLE_COLUMNS]
