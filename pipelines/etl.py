@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -141,8 +140,8 @@ def cached_reports(db_path: Path, name: str, key: str) -> list[StageReport] | No
 
 
 # -- the steps -------------------------------------------------------------------------------------------
-def plain_parse_all(files: list[Path], work_dir: Path, config: EtlConfig) -> list[ParsedFile]:
-    return parse_files(files, work_dir, config)  # one file per core at a time, on threads
+def plain_parse_all(files: list[Path], config: EtlConfig) -> list[ParsedFile]:
+    return parse_files(files, config)  # one file per core at a time, on threads
 
 
 def ingest_step(files: list[Path], db_path: Path, config: EtlConfig, key: str, parse_all=plain_parse_all,
@@ -155,13 +154,9 @@ def ingest_step(files: list[Path], db_path: Path, config: EtlConfig, key: str, p
     if cached is not None:
         return StepResult(INGEST, cached, key, skipped=True)
     plan = plan_ingest(files, db_path, config)
-    work_dir = db_path.with_name(db_path.name + ".parse")  # swept by Warehouse.building after a crash
-    work_dir.mkdir(exist_ok=True)
-    try:
-        parsed = parse_all(plan.to_parse, work_dir, config) if plan.to_parse else []
-        loaded = load(db_path, parsed, plan.names)
-    finally:
-        shutil.rmtree(work_dir, ignore_errors=True)
+    parsed = parse_all(plan.to_parse, config) if plan.to_parse else []  # frames in memory, no work files
+    loaded = load(db_path, parsed, plan.names)
+    del parsed
     by_file = {r.stage: r for r in loaded + plan.unchanged}
     reports = [by_file.pop(f"ingest:{n}") for n in plan.names if f"ingest:{n}" in by_file]
     reports += list(by_file.values())

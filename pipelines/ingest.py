@@ -11,9 +11,15 @@ Tables written (schemas.raw holds their columns and Pandera models):
 The tables mirror the folder: an unchanged file (same sha256 and parser version) is not parsed again, a changed
 file replaces its own rows, and the rows of a file that left the folder are removed.
 
-``parse_file`` is pure (one file -> Parquet under a work folder, no database), so files can be parsed in
-parallel; ``load_parsed`` is the single writer. :func:`pipelines.etl.ingest_step` runs both (the ETL's only
-ingest sequence). The tables' DDL is ``sql/raw/<table>.sql``.
+``parse_file`` is pure (one file -> its typed rows and rejects as Polars frames in memory, no database, no
+file written), so files can be parsed in parallel; ``load_parsed`` is the single writer, inserting the frames
+as they are. No work files are written and read again: at full scale (10 M rows) that saves the 2.0-2.1
+cpu-s of writing Parquet and the scans. A file's columns that hold one value on every row (its name; for an
+FHWA file its dataset, location and period, and the six all-NULL zone columns) are not carried as columns:
+the insert adds them as SQL constants (the full-scale insert from memory, three alternating runs at load
+8-13: 7.3-10.0 cpu-s with every column, 6.8-7.4 without them; same table content).
+:func:`pipelines.etl.ingest_step` runs both (the ETL's only ingest sequence). The tables' DDL is
+``sql/raw/<table>.sql``.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ from schemas.raw import (
     INGEST_LOG_COLUMNS,
     RAW_COLUMNS,
     REJECT_COLUMNS,
+    SOURCE_COLUMNS,
     IngestLog,
     RawReject,
     RawTrajectory,
@@ -79,7 +86,7 @@ belong to different periods."""
 
 @dataclass(frozen=True)
 class ParsedFile:
-    """One raw file, parsed: where its typed rows and rejects are (Parquet), and its counts."""
+    """One raw file, parsed: its typed rows and rejects, and its counts."""
 
     source_file: str
     """File name as found in the raw folder."""
@@ -93,13 +100,25 @@ class ParsedFile:
     skipped_locations: tuple[tuple[str, int], ...]
     """(location, rows) of the combined CSV's non-freeway rows, skipped."""
     dataset_ids: tuple[int, ...]
-    rows_path: str
-    """Parquet of the rows to load, in schemas.raw.RAW_COLUMNS order and types."""
-    rejects_path: str
-    """Parquet of the rejects, schemas.raw.REJECT_COLUMNS."""
+    varying: pl.DataFrame = field(repr=False, compare=False)
+    """The rows to load, checked against ParsedTrajectory: the columns of schemas.raw.RAW_COLUMNS that are
+    not in ``constants``, in that order and those types."""
+    constants: tuple[tuple[str, object], ...]
+    """(column, value) of the raw.trajectories columns that hold one value on every row of the file (None:
+    all NULL), in RAW_COLUMNS order."""
+    rejects: pl.DataFrame = field(repr=False, compare=False)
+    """The rejects, schemas.raw.REJECT_COLUMNS, checked against RawReject."""
     duration_s: float
     parsed_at: datetime
     """UTC, naive."""
+
+    def table_rows(self) -> pl.LazyFrame:
+        """The file's raw.trajectories rows, every column in RAW_COLUMNS order: ``varying`` with the constants."""
+        return _with_constants(self.varying.lazy(), self.constants)
+
+    @property
+    def rows(self) -> pl.DataFrame:
+        return self.table_rows().collect()
 
 
 @dataclass
@@ -257,6 +276,34 @@ def _to_contract(rows: pl.DataFrame, name: str) -> pl.DataFrame:
     )
 
 
+def _with_constants(varying: pl.LazyFrame, constants: tuple[tuple[str, object], ...]) -> pl.LazyFrame:
+    return varying.with_columns(
+        pl.lit(v, POLARS_TYPES[RAW_COLUMNS[c]]).alias(c) for c, v in constants
+    ).select(list(RAW_COLUMNS))
+
+
+def _split_constants(rows: pl.DataFrame, name: str, parsed_columns: list[str],
+                     fhwa_dataset: int | None) -> tuple[pl.DataFrame, tuple[tuple[str, object], ...]]:
+    """``rows`` (a file's raw.trajectories rows, :func:`_to_contract`) -> (the columns that vary, (column,
+    value) of those one value on every row by construction: the file name, the source columns its layout does
+    not have (NULL), and an FHWA file's dataset, location and period). Each is checked to hold that value."""
+    values: dict[str, object] = {"source_file": name}
+    if fhwa_dataset is not None:
+        location, period, _ = DATASETS[fhwa_dataset]
+        values.update(dataset_id=fhwa_dataset, location=location, period=period)
+    values.update({c: None for c in SOURCE_COLUMNS if c not in parsed_columns})
+    constants = tuple((c, values[c]) for c in RAW_COLUMNS if c in values)
+    if rows.height:
+        held = rows.select(
+            (pl.col(c).is_null() if v is None else pl.col(c).eq_missing(v)).all().alias(c) for c, v in constants
+        ).row(0, named=True)
+        wrong = [c for c, ok in held.items() if not ok]
+        if wrong:
+            raise IngestError(f"{name}: the parsed rows' column {wrong[0]} holds other values than "
+                              f"{values[wrong[0]]!r}; expected that one value on every row")
+    return rows.drop([c for c, _ in constants]), constants
+
+
 def _reject_summary(rejects: pl.DataFrame, limit: int = 5) -> str:
     lines = [
         f"line {r['line_number']}, column {r['column_name']}: {r['value']!r}: {r['reason']}"
@@ -296,11 +343,11 @@ def _parse_by_line(data: bytes, name: str, layout: Layout) -> tuple[pl.DataFrame
     return pl.concat(parts), pl.concat(reject_parts), lines.height
 
 
-def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> ParsedFile:
-    """Detects the layout of one raw file, types its rows and writes them and its rejects as Parquet under
-    ``work_dir``. Touches no database. IngestError when the file cannot be ingested, or when it has more
+def parse_file(path: Path, config: EtlConfig = EtlConfig()) -> ParsedFile:
+    """Detects the layout of one raw file and types its rows and rejects, checked against the raw schemas.
+    Touches no database and writes no file. IngestError when the file cannot be ingested, or when it has more
     rejects than allowed (none for FHWA layouts, ``config.max_reject_fraction`` of its lines for the combined
-    CSV); nothing is written then."""
+    CSV)."""
     t0 = time.perf_counter()
     path = Path(path)
     name = path.name
@@ -344,6 +391,7 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
         )
 
     skipped: tuple[tuple[str, int], ...] = ()
+    parsed_columns = rows.columns
     if layout.name == "datagov-csv":
         freeway = pl.col("location").is_in(FREEWAY_LOCATIONS)
         skipped = tuple(
@@ -360,15 +408,7 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
     _validate(RawReject, rejects, name, "raw.rejects")
     rows_skipped = sum(n for _, n in skipped)
     dataset_ids = tuple(sorted(rows["dataset_id"].unique().to_list()))
-
-    work_dir = Path(work_dir)
-    work_dir.mkdir(parents=True, exist_ok=True)
-    rows_path = work_dir / f"{name}.{sha[:16]}.rows.parquet"
-    rejects_path = work_dir / f"{name}.{sha[:16]}.rejects.parquet"
-    # Work files live for one ingest, mostly in the page cache: no compression (0.4 s instead of lz4's 0.6 s
-    # per 2 M rows, and DuckDB loads them as fast), no statistics.
-    rows.write_parquet(rows_path, compression="uncompressed", statistics=False)
-    rejects.write_parquet(rejects_path, compression="lz4")
+    varying, constants = _split_constants(rows, name, parsed_columns, fhwa_dataset)
     return ParsedFile(
         source_file=name,
         sha256=sha,
@@ -380,25 +420,25 @@ def parse_file(path: Path, work_dir: Path, config: EtlConfig = EtlConfig()) -> P
         rows_loaded=rows.height,
         skipped_locations=skipped,
         dataset_ids=dataset_ids,
-        rows_path=str(rows_path),
-        rejects_path=str(rejects_path),
+        varying=varying,
+        constants=constants,
+        rejects=rejects,
         duration_s=time.perf_counter() - t0,
         parsed_at=datetime.now(UTC).replace(tzinfo=None),
     )
 
 
 
-def parse_files(files: list[Path], work_dir: Path, config: EtlConfig = EtlConfig(),
-                workers: int | None = None) -> list[ParsedFile]:
+def parse_files(files: list[Path], config: EtlConfig = EtlConfig(), workers: int | None = None) -> list[ParsedFile]:
     """:func:`parse_file` of every file, in order, ``workers`` at a time (default: one more than the cores, as
     a parse holds the GIL for parts of its time: six full-scale files in 11.3-11.5 s instead of 11.6-13.1 s on
     2 cores with nice-19 jobs beside it, 0.2 GB more memory). Threads, not processes: Polars, numpy, hashlib and file reads release the
     GIL, and threads need no spawn (Polars' pool does not survive a fork) nor a __main__ guard in the caller."""
     workers = min(len(files), len(os.sched_getaffinity(0)) + 1) if workers is None else workers
     if workers <= 1:
-        return [parse_file(p, work_dir, config) for p in files]
+        return [parse_file(p, config) for p in files]
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(lambda p: parse_file(p, work_dir, config), files))
+        return list(pool.map(lambda p: parse_file(p, config), files))
 
 
 # -- load (the single writer) --------------------------------------------------------------------------------
@@ -489,8 +529,8 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
     """Writes parsed files into the DuckDB file ``db_path``: each replaces its own rows in raw.trajectories,
     raw.rejects and raw.ingest_log; rows of files not in ``raw_dir_files`` (the names now in the raw folder)
     are removed. Validates with the Pandera models first. One StageReport per parsed file, then one per
-    removed file. Checks the Parquet files against the Pandera models (columns and types; parse_file checked
-    the values), the datasets' owners and the row counts. All in one transaction: on an error nothing
+    removed file. Checks the frames against the Pandera models (columns and types; parse_file checked the
+    values), the datasets' owners and the row counts. All in one transaction: on an error nothing
     changes."""
     t0 = time.perf_counter()
     names = [p.source_file for p in parsed]
@@ -500,9 +540,9 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
     if missing:
         raise IngestError(f"{missing[0]} was parsed but is not in the raw folder listing {raw_dir_files}")
     for p in parsed:
-        # parse_file checked the data; a scan is checked for columns and types only (pandera's LazyFrame default)
-        _validate(RawTrajectory, pl.scan_parquet(p.rows_path), p.source_file, "raw.trajectories")
-        _validate(RawReject, pl.scan_parquet(p.rejects_path), p.source_file, "raw.rejects")
+        # parse_file checked the data; a LazyFrame is checked for columns and types only (pandera's default)
+        _validate(RawTrajectory, p.table_rows(), p.source_file, "raw.trajectories")
+        _validate(RawReject, p.rejects.lazy(), p.source_file, "raw.rejects")
 
     reports: list[StageReport] = []
     with connect(db_path) as con:
@@ -527,8 +567,16 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
                 replaced = con.execute(sql_text("queries/ingest_file_rows"), {"file": p.source_file}).fetchall()[0][0]
                 for t in _TABLES:
                     con.execute(f"delete from {t} where source_file = ?", [p.source_file])
-                con.execute("insert into raw.trajectories by name select * from read_parquet(?)", [p.rows_path])
-                con.execute("insert into raw.rejects by name select * from read_parquet(?)", [p.rejects_path])
+                constants = "".join(f", ?::{RAW_COLUMNS[c]} as {c}" for c, _ in p.constants)
+                for table, frame, extra, values in (
+                    ("raw.trajectories", p.varying, constants, [v for _, v in p.constants]),
+                    ("raw.rejects", p.rejects, "", []),
+                ):
+                    con.register("parsed_rows", frame)  # read in place through Arrow, not copied
+                    try:
+                        con.execute(f"insert into {table} by name select *{extra} from parsed_rows", values)
+                    finally:
+                        con.unregister("parsed_rows")
                 con.execute(
                     f"insert into raw.ingest_log values ({', '.join('?' * len(INGEST_LOG_COLUMNS))})",
                     [

@@ -75,9 +75,10 @@ def _report_step(result: StepResult) -> StepResult | State:
 
 
 @task(name="parse raw file", **IO_RETRIES)
-def parse_raw_file(path: Path, work_dir: Path, config: EtlConfig) -> ParsedFile:
-    """One raw NGSIM file parsed into the work folder (runs on the flow's task runner, in parallel)."""
-    parsed = parse_file(path, work_dir, config)
+def parse_raw_file(path: Path, config: EtlConfig) -> ParsedFile:
+    """One raw NGSIM file parsed into typed frames (runs on the flow's task runner, in parallel; a Dask
+    worker's frames come back pickled)."""
+    parsed = parse_file(path, config)
     get_run_logger().info("%s: %s lines read, %s rows parsed (%s layout)", parsed.source_file,
                           f"{parsed.rows_read:,}", f"{parsed.rows_loaded:,}", parsed.layout)
     return parsed
@@ -139,9 +140,9 @@ class PrefectRunner(Runner):
         self.previous = [_edge(state)]
         return state.result()
 
-    def _parse_all(self, files: list[Path], work_dir: Path, config: EtlConfig) -> list[PrefectFuture]:
+    def _parse_all(self, files: list[Path], config: EtlConfig) -> list[PrefectFuture]:
         return [parse_raw_file.with_options(task_run_name=f"parse {Path(f).name}").submit(
-                    f, work_dir, config, wait_for=self.previous) for f in files]
+                    f, config, wait_for=self.previous) for f in files]
 
     def _load(self, db_path: Path, parsed: list[PrefectFuture], files: list[str]) -> list[StageReport]:
         for future in parsed:  # a failed parse raises its own error (file, line, column); else the load task

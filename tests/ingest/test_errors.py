@@ -24,12 +24,13 @@ def _txt_with(tmp_path, edit) -> tuple:
 
 
 def _fails(path, *needles, config=EtlConfig()):
+    before = sorted(path.parent.rglob("*"))
     with pytest.raises(IngestError) as e:
-        parse_file(path, path.parent / "work", config)
+        parse_file(path, config)
     msg = str(e.value)
     for n in (path.name, *needles):
         assert n in msg, f"{n!r} not in {msg!r}"
-    assert not (path.parent / "work").exists() or not any((path.parent / "work").iterdir())
+    assert sorted(path.parent.rglob("*")) == before  # nothing written
     return msg
 
 

@@ -42,7 +42,7 @@ def test_listing_plan_and_parse_hash_each_file_once(tmp_path, counting):
     files = list_raw_files(raw)  # listed once, as a run does
     digests = etl.input_digests(files)  # the step keys
     plan = ingest.plan_ingest(files, tmp_path / "absent.duckdb")
-    parsed = ingest.parse_files(plan.to_parse, tmp_path / "work")
+    parsed = ingest.parse_files(plan.to_parse)
     assert counting.made == 2
     assert [[p.source_file, p.sha256] for p in parsed] == digests
     assert all(sha == hashlib.sha256((raw / name).read_bytes()).hexdigest() for name, sha in digests)
@@ -58,7 +58,7 @@ def test_a_rewritten_file_is_hashed_again_even_with_its_old_size_and_mtime(tmp_p
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))  # same size, same mtime: only the ctime tells
     second = ingest.raw_file_sha256(path)
     assert second == hashlib.sha256(changed).hexdigest() != first
-    assert ingest.parse_file(path, tmp_path / "work").sha256 == second
+    assert ingest.parse_file(path).sha256 == second
     assert counting.made == 2
 
 

@@ -86,11 +86,11 @@ def test_load_parsed_is_all_or_nothing(folder, tmp_path):
     raw, db = folder
     ingest(raw, db)
     before = _state(db)
-    good = parse_file(raw / download_name(1), tmp_path / "work")
+    good = parse_file(raw / download_name(1))
     clash = tmp_path / "other" / "trajectories-0805am-0820am.txt"  # dataset 2, also in combined.csv
     clash.parent.mkdir()
     write_txt(clash, sample_rows(2))
-    bad = parse_file(clash, tmp_path / "work")
+    bad = parse_file(clash)
     with pytest.raises(IngestError, match="both hold dataset 2"):
         load_parsed(db, [good, bad], [p.name for p in raw.iterdir()] + [clash.name])
     assert _state(db) == before

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import duckdb
 import polars as pl
 import pytest
 from pandera.errors import SchemaError, SchemaErrors
 
-from ingest.helpers import download_name, ingest, sample_rows, write_txt
-from pipelines.ingest import IngestError, parse_file
+from ingest.helpers import download_name, ingest, sample_rows, write_datagov, write_txt
+from pipelines.ingest import IngestError, _split_constants, parse_file
 from pipelines.layouts import POLARS_TYPES
 from pipelines.stages.common import sql_text
 from schemas.raw import INGEST_LOG_COLUMNS, RAW_COLUMNS, REJECT_COLUMNS, IngestLog, RawReject, RawTrajectory
@@ -44,7 +46,7 @@ def test_the_ddl_in_sql_raw_follows_the_column_contracts(table, contract):
 @pytest.fixture
 def parsed(tmp_path):
     path = write_txt(tmp_path / download_name(4), sample_rows(4))
-    return pl.read_parquet(parse_file(path, tmp_path / "work").rows_path)
+    return parse_file(path).rows
 
 
 def test_parsed_rows_pass(parsed):
@@ -67,6 +69,30 @@ def test_bad_rows_fail(parsed, edit):
         RawTrajectory.validate(parsed.with_columns(edit), lazy=True)
 
 
+ZONE_COLUMNS = ("o_zone", "d_zone", "int_id", "section_id", "direction", "movement")
+
+
+def test_a_files_constant_columns_are_carried_as_values_and_checked(tmp_path):
+    path = write_txt(tmp_path / download_name(4), sample_rows(4))
+    p = parse_file(path)
+    assert p.constants == (("dataset_id", 4), ("location", "i-80"), ("period", "0400-0415"),
+                           ("source_file", path.name), *((c, None) for c in ZONE_COLUMNS))
+    assert p.varying.columns == [c for c in RAW_COLUMNS if c not in dict(p.constants)]
+    combined = parse_file(write_datagov(tmp_path / "combined.csv", [(sample_rows(2, vehicles=2), "us-101"),
+                                                                     (sample_rows(6, vehicles=2), "i-80")]))
+    assert combined.constants == (("source_file", "combined.csv"),)  # dataset, location and period vary
+    assert combined.rows["dataset_id"].unique().sort().to_list() == [2, 6]
+    # a column said to be constant that is not: refused, naming the file and the column
+    rows = p.rows.with_columns(pl.when(pl.col("line_number") == 3).then(pl.lit("us-101"))
+                               .otherwise(pl.col("location")).alias("location"))
+    with pytest.raises(IngestError, match="trajectories-0400-0415.txt: the parsed rows' column location holds other"):
+        _split_constants(rows, path.name, [c for c in RAW_COLUMNS if c not in ZONE_COLUMNS], 4)
+    rows = p.rows.with_columns(pl.when(pl.col("line_number") == 2).then(pl.lit(3, pl.Int16))
+                               .otherwise(pl.col("movement")).alias("movement"))
+    with pytest.raises(IngestError, match="column movement holds other values than None"):
+        _split_constants(rows, path.name, [c for c in RAW_COLUMNS if c not in ZONE_COLUMNS], 4)
+
+
 def test_an_implausible_value_stops_the_ingest(tmp_path):
     raw = tmp_path / "raw"
     raw.mkdir()
@@ -77,12 +103,11 @@ def test_an_implausible_value_stops_the_ingest(tmp_path):
         ingest(raw, tmp_path / "w.duckdb")
 
 
-def test_load_parsed_refuses_parquet_of_another_schema(tmp_path):
+def test_load_parsed_refuses_rows_of_another_schema(tmp_path):
     from pipelines.ingest import load_parsed
 
     path = write_txt(tmp_path / download_name(4), sample_rows(4))
-    parsed = parse_file(path, tmp_path / "work")
-    rows = pl.read_parquet(parsed.rows_path)
-    rows.with_columns(pl.col("v_class").cast(pl.Int64)).write_parquet(parsed.rows_path)
+    parsed = parse_file(path)
+    parsed = dataclasses.replace(parsed, varying=parsed.varying.with_columns(pl.col("v_class").cast(pl.Int64)))
     with pytest.raises(IngestError, match="trajectories-0400-0415.txt: rows fail the raw.trajectories schema"):
         load_parsed(tmp_path / "w.duckdb", [parsed], [path.name])

@@ -63,7 +63,7 @@ def test_an_unreadable_file_is_an_error_naming_it(raw):
         with pytest.raises(IngestError, match=r"trajectories-0805am-0820am.txt: cannot be read \(Permission denied"):
             list_raw_files(raw)
         with pytest.raises(IngestError, match=r"cannot be read \(Permission denied"):
-            parse_file(victim, raw.parent / "work")
+            parse_file(victim)
     finally:
         victim.chmod(0o644)
 
@@ -83,4 +83,4 @@ def test_a_regular_file_whose_read_fails_is_an_error_naming_it(raw):
     with pytest.raises(IngestError, match=r"trajectories-0820am-0835am.txt: cannot be read \("):
         list_raw_files(raw)
     with pytest.raises(IngestError, match=r"trajectories-0820am-0835am.txt: cannot be read \("):
-        parse_file(victim, raw.parent / "work")
+        parse_file(victim)

@@ -46,11 +46,7 @@ def _clean_file(folder: Path, layout: str) -> Path:
 
 
 def _rows(path: Path) -> pl.DataFrame:
-    parsed = parse_file(path, path.parent / "work", EtlConfig())
-    rows = pl.read_parquet(parsed.rows_path)
-    Path(parsed.rows_path).unlink()
-    Path(parsed.rejects_path).unlink()
-    return rows.sort("line_number")
+    return parse_file(path, EtlConfig()).rows.sort("line_number")
 
 
 def _split_fields(line: bytes, layout: str) -> list[bytes]:

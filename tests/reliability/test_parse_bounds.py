@@ -52,12 +52,13 @@ CASES = [
 
 
 def _refused(path, *needles):
+    before = sorted(path.parent.rglob("*"))
     with pytest.raises(IngestError) as e:
-        parse_file(path, path.parent / "work", EtlConfig())
+        parse_file(path, EtlConfig())
     msg = str(e.value)
     for n in (path.name, *needles):
         assert n in msg, f"{n!r} not in {msg!r}"
-    assert not (path.parent / "work").exists() or not any((path.parent / "work").iterdir())
+    assert sorted(path.parent.rglob("*")) == before  # nothing written
     return msg
 
 
@@ -121,7 +122,7 @@ def test_a_file_that_opens_with_more_blank_lines_than_the_head_is_recognised_and
     path = tmp_path / download_name(1)
     path.write_text("\n" * 100_000 + "".join(txt_line(r) + "\n" for r in rows))
     assert raw_layouts([path])[path].name == "fhwa-txt"
-    parsed = parse_file(path, tmp_path / "work", EtlConfig())
+    parsed = parse_file(path, EtlConfig())
     assert parsed.layout == "fhwa-txt" and parsed.rows_loaded == len(rows)
     blank = tmp_path / download_name(2)
     blank.write_text(" \n" * 100_000)
