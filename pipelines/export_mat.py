@@ -58,7 +58,6 @@ which string matching finds little. Every other column (ids, frames, lanes, labe
 shrinks 5-60x by string matching at level 1 and is cheap to match."""
 MAT_HEADER_BYTES = 128
 MAT_TEXT_BYTES = 116  # the descriptive text at the start of the header
-BATCH_ROWS = 1 << 20  # rows per Parquet read: 4 MB of float32, reused pages instead of a fresh column each time
 
 
 def tracks_cells(tracks: pl.DataFrame, vehicles: pl.DataFrame) -> np.ndarray:
@@ -126,9 +125,12 @@ def check_traj_size(split: str, rows: int) -> None:
 
 
 def read_column(samples: pq.ParquetFile, name: str) -> Iterator[np.ndarray]:
-    """One column of samples.parquet as float32 chunks of up to :data:`BATCH_ROWS` rows."""
-    for batch in samples.iter_batches(batch_size=BATCH_ROWS, columns=[name]):
-        yield batch.column(0).to_numpy(zero_copy_only=False).astype("<f4", copy=False)
+    """One column of samples.parquet as float32 chunks, one per row group (the publisher writes up to 2**20 rows
+    in each, :data:`pipelines.publish.ROW_GROUP_ROWS`): read as stored, with no batches re-cut across row groups
+    (the full-scale train split's 47 columns: 1.40-1.51 instead of 1.62-1.83 cpu-s on one thread, alternating)."""
+    for group in range(samples.metadata.num_row_groups):
+        for chunk in samples.read_row_group(group, columns=[name], use_threads=False).column(0).chunks:
+            yield chunk.to_numpy(zero_copy_only=False).astype("<f4", copy=False)
 
 
 class HuffmanOnly(NamedTuple):

@@ -167,4 +167,4 @@ def test_only_the_coordinates_of_traj_are_huffman_coded(tmp_path):
     source = tmp_path / "samples.parquet"
     _samples(3000).write_parquet(source, row_group_size=1000)
     marked = [isinstance(c, export_mat.HuffmanOnly) for c in export_mat.traj_chunks(pq.ParquetFile(source))]
-    assert marked == [name in ("local_x", "local_y") for name in SAMPLE_COLUMNS]
+    assert marked == [name in ("local_x", "local_y") for name in SAMPLE_COLUMNS for _ in range(3)]  # 3 row groups
