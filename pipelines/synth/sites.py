@@ -18,6 +18,10 @@ from schemas.raw import DATASETS
 
 PDT = timezone(timedelta(hours=-7))
 
+ACC_NOISE_SD = 0.35
+"""Default std of the drivers' acceleration noise, m/s² (driver-internal variability: the waves of stochastic car
+following); a period may set its own (Period.acc_noise_sd)."""
+
 
 @dataclass(frozen=True)
 class Period:
@@ -65,6 +69,9 @@ class Period:
     (facts §2.2 segment speeds): the merge, not the downstream end, is what holds it back."""
     drop: tuple[tuple[float, float], ...] = ()
     """The drop over time: (time from recording start in s, time-gap factor in the stretch); linearly interpolated."""
+    acc_noise_sd: float = ACC_NOISE_SD
+    """Std of the drivers' acceleration noise in this period, m/s² (pipelines.synth.sim: an AR(1) noise per driver,
+    faded out below 2 m/s)."""
 
     @property
     def first_global_ms(self) -> int:
@@ -136,11 +143,12 @@ class Site:
 
 
 def _period(site: str, index: int, nominal: datetime, lead_s: float, first_frame: int, demand, ramp, bn, trucks,
-            tgf: float = 1.0, v_max: float = 30.0, wave: tuple[float, ...] = (0.0, 180.0), drop_ft=None, drop=()):
+            tgf: float = 1.0, v_max: float = 30.0, wave: tuple[float, ...] = (0.0, 180.0), drop_ft=None, drop=(),
+            noise: float = ACC_NOISE_SD):
     dataset_id = [k for k, (loc, _, _) in DATASETS.items() if loc == site][index]
     _, label, file_name = DATASETS[dataset_id]
     return Period(index, dataset_id, label, file_name, nominal, lead_s, first_frame, tuple(demand), ramp, bn, trucks,
-                  tgf, v_max, *wave, drop_ft=drop_ft, drop=tuple(drop))
+                  tgf, v_max, *wave, drop_ft=drop_ft, drop=tuple(drop), acc_noise_sd=noise)
 
 
 def _origin(local_xy: tuple[float, float], global_xy: tuple[float, float], heading_deg: float) -> tuple[float, float]:
