@@ -87,6 +87,29 @@ def table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, dict]:
     return out
 
 
+_VERIFIED: dict[tuple, str] = {}
+"""sha256 of the published split files :func:`file_problem` found as their manifest records them, by
+:func:`_identity`: the split repair hard-links those files into the version it publishes (same inode, size and
+mtime) and takes them as verified instead of hashing them again (:func:`verified_before`). Emptied by each run's
+check of the published files (:func:`published_damage`), so no entry outlives the run that made it."""
+
+
+def _identity(path: Path) -> tuple:
+    """What a hard link shares with the file it names, and any write changes: device, inode, size, mtime (ns).
+    Not the ctime, which the link itself changes."""
+    st = path.stat()
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def verified_before(path: Path, want: dict) -> bool:
+    """True when ``path`` is a file verified in this run with the sha256 and size of ``want`` and not written since."""
+    try:
+        identity = _identity(path)
+    except OSError:
+        return False
+    return _VERIFIED.get(identity) == want.get("sha256") and identity[2] == want.get("bytes")
+
+
 def file_checksum(path: Path) -> dict:
     """``{"sha256", "bytes"}`` of one file, as the manifest records each Parquet file."""
     return {"sha256": file_sha256(path), "bytes": path.stat().st_size}
@@ -227,8 +250,12 @@ def file_problem(path: Path, want: dict, contents: bool = True) -> str | None:
         return f"{path} is not a regular file"
     if st.st_size != want.get("bytes"):
         return f"{path} has {st.st_size:,} bytes, the manifest says {want.get('bytes'):,}"
-    if contents and file_sha256(path) != want.get("sha256"):
-        return f"{path}: its sha256 differs from the manifest's (the file was changed)"
+    if contents:
+        identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        if file_sha256(path) != want.get("sha256"):
+            return f"{path}: its sha256 differs from the manifest's (the file was changed)"
+        if _identity(path) == identity:  # not written while it was read
+            _VERIFIED[identity] = want["sha256"]
     return None
 
 
@@ -421,6 +448,7 @@ def compare_published_counts(manifest: dict, report: CheckReport) -> None:
 def published_damage(wh: Warehouse) -> tuple[list[str], list[str]]:
     """(problems of ngsim.duckdb, problems of the published splits) against the manifest, before a run
     trusts any skip; both empty for a sound warehouse, and for one that has never been published."""
+    _VERIFIED.clear()
     if not wh.db_path.exists() and not (wh.splits_root / "CURRENT").exists():
         return [], []
     manifest, why = published_manifest(wh)

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 
 from pipelines.comments import write_comments
 from pipelines.config import EtlConfig
-from pipelines.integrity import file_checksum, manifest_fields, table_checksums
+from pipelines.integrity import file_checksum, manifest_fields, table_checksums, verified_before
 from pipelines.report import StageReport
 from pipelines.stages.common import StageError, Timer, connect, read_in_order, require_table, sql_text, validate
 from schemas.splits import (
@@ -316,8 +316,10 @@ def repair_outputs(db_path: Path, warehouse: Warehouse, version: str, manifest_b
     files written again and the sound ones, and swapped in whole
     (:meth:`schemas.warehouse.Warehouse.publish_splits`). A sound file is hard-linked into the staged folder
     only when its published name is its only one and lies inside the version folder (:func:`own_file`), else
-    copied, so that no published file shares its inode with a file elsewhere. Every staged file is then hashed
-    once against the manifest: a kept one that differs is written again too. A file written again must have the
+    copied, so that no published file shares its inode with a file elsewhere. Every staged file is then checked
+    once against the manifest: a linked one that this run verified already (same inode, size and mtime,
+    :func:`pipelines.integrity.verified_before`) is not hashed again, any other is hashed; a kept one that
+    differs is written again too. A file written again must have the
     sha256 and size that the manifest records for it: it is then byte for byte the file that was validated when
     the version was first published, so it is not validated again. None (nothing published) when one differs:
     the caller publishes the version whole, with a new manifest."""
@@ -334,7 +336,8 @@ def repair_outputs(db_path: Path, warehouse: Warehouse, version: str, manifest_b
                 link_or_copy(published / rel, staged / rel)
             else:
                 shutil.copyfile(published / rel, staged / rel)
-        changed = {rel for rel in kept if file_checksum(staged / rel) != expected[rel]}
+        changed = {rel for rel in kept
+                   if not verified_before(staged / rel, expected[rel]) and file_checksum(staged / rel) != expected[rel]}
         for rel in changed:
             (staged / rel).unlink()
         rewrite = damaged | changed

@@ -13,6 +13,7 @@ import duckdb
 import pytest
 import typer
 
+import pipelines.integrity
 import pipelines.publish
 import schemas.warehouse
 from pipelines.audit import SuspiciousData
@@ -382,6 +383,28 @@ def test_a_rerun_whose_only_damage_is_one_split_file_writes_that_file_alone(ware
     publish = [r for r in result.reports if r.stage == PUBLISH]
     assert "written again: train/tracks.parquet" in publish[0].notes, publish
     assert [p.name for p in wh.build_dir.iterdir() if not p.name.endswith(".lock")] == []
+
+
+@pytest.mark.slow
+def test_a_repair_hashes_each_sound_split_file_once(warehouse_copy, sim_raw, code_root, monkeypatch):
+    """One flipped byte in train/tracks.parquet: the re-run's check of the published files hashes every file, and
+    the repair that follows links the eight sound ones into the version it publishes without hashing them again
+    (before: each was hashed twice, by the check and by the repair)."""
+    folder = Warehouse(warehouse_copy).current_splits()
+    sound = {rel: ino for rel, ino in _inodes(folder).items() if rel != "train/tracks.parquet"}
+    _flip_byte(folder / "train" / "tracks.parquet", 200)
+    real, hashed = pipelines.integrity.file_sha256, []
+
+    def counting(path):
+        hashed.append(os.stat(path).st_ino)
+        return real(path)
+
+    monkeypatch.setattr(pipelines.integrity, "file_sha256", counting)
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    assert "written again: train/tracks.parquet" in [r for r in result.reports if r.stage == PUBLISH][0].notes
+    assert {rel: hashed.count(ino) for rel, ino in sound.items()} == {rel: 1 for rel in sound}
+    assert {rel: ino for rel, ino in _inodes(Warehouse(warehouse_copy).current_splits()).items() if rel in sound} == sound
+    assert verify_warehouse(warehouse_copy).ok
 
 
 @pytest.mark.slow
