@@ -8,6 +8,10 @@ timed). Each measured step runs in its own child process so that its peak RSS is
 and after the ETL and their mean is the baseline. Last, the ETL runs again on the same files and warehouse with
 nothing changed (its time, the steps skipped, and whether ngsim.duckdb was rewritten are printed).
 Goal (issue 11): ETL + export <= 2x the copy, peak RSS <= 6 GB.
+``--prefect``: also the path a user runs, ``ngsim etl`` from the command line (the ngsim-etl Prefect flow) into a
+fresh warehouse, against a warm Prefect server: one is started first (untimed, its own PREFECT_HOME, on 127.0.0.1)
+and named by PREFECT_API_URL. Printed beside the ETL child's wall (both include the interpreter and the imports);
+off by default, so the headline ratio stays the plain run_etl's, comparable with every figure below.
 The 1-minute load average is printed before and after (the machine is shared).
 
 Bytecode: the children run as Python runs on a user's machine by default, writing and reusing compiled bytecode:
@@ -45,10 +49,12 @@ import argparse
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -124,6 +130,13 @@ register_polars_backends()  # what the first Pandera validation of a Polars fram
 print(json.dumps({{"rss_kb": 0}}))
 """
 
+PREFECT_WARMUP = r"""
+import json, sys
+sys.path.insert(0, {repo!r})
+import pipelines.cli, pipelines.orchestration.etl_flow, pipelines.orchestration.server
+print(json.dumps({{"rss_kb": 0}}))
+"""
+
 CHILD_ENV: dict[str, str] = {}
 """The children's environment: this one with bytecode written and reused under the bench's own folder (main)."""
 
@@ -140,6 +153,44 @@ def child(code: str) -> tuple[dict, float, float]:
     return out, wall, out["rss_kb"] / 1024**2
 
 
+def prefect_etl(raw: Path, work: Path) -> float:
+    """Wall seconds of ``ngsim etl --raw raw --warehouse work/wh-flow`` against a Prefect server started here first
+    (untimed) and stopped after."""
+    home = work / "prefect-home"
+    env = {k: v for k, v in CHILD_ENV.items() if k not in ("PREFECT_API_URL", "PREFECT_PROFILE")}
+    env["PREFECT_HOME"] = str(home)
+    child(PREFECT_WARMUP.format(repo=str(REPO)))  # untimed: compiles the flow's imports (Prefect) into --pycache
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    url = f"http://127.0.0.1:{port}/api"
+    log = open(work / "prefect-server.log", "w")
+    server = subprocess.Popen([str(REPO / ".venv" / "bin" / "prefect"), "server", "start", "--host", "127.0.0.1",
+                               "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        started = time.perf_counter()
+        while True:
+            try:
+                urllib.request.urlopen(url + "/health", timeout=2).close()
+                break
+            except OSError:
+                if server.poll() is not None or time.perf_counter() - started > 600:
+                    sys.exit(f"the Prefect server did not start; see {work / 'prefect-server.log'}")
+                time.sleep(0.5)
+        t0 = time.perf_counter()
+        proc = subprocess.run([str(REPO / ".venv" / "bin" / "ngsim"), "etl", "--raw", str(raw), "--warehouse",
+                               str(work / "wh-flow")], env={**env, "PREFECT_API_URL": url}, capture_output=True,
+                              text=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            sys.exit(f"ngsim etl failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+        return wall
+    finally:
+        server.terminate()
+        server.wait(60)
+        log.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=15.0)
@@ -147,6 +198,8 @@ def main() -> None:
     ap.add_argument("--format", default="fhwa-txt", choices=["fhwa-txt", "fhwa-csv"])
     ap.add_argument("--raw", type=Path, default=None, help="folder of the six raw files (generated if empty)")
     ap.add_argument("--keep", action="store_true", help="keep the warehouse written by the ETL")
+    ap.add_argument("--prefect", action="store_true",
+                    help="also time `ngsim etl` (the Prefect flow) against a warm server, after the rest")
     ap.add_argument("--pycache", type=Path, default=Path(tempfile.gettempdir()) / "ngsim-bench-pycache",
                     help="the children's bytecode folder (PYTHONPYCACHEPREFIX)")
     args = ap.parse_args()
@@ -179,6 +232,7 @@ def main() -> None:
                                                         out=str(work / "copy2.parquet"), fmt=args.format))
         # the same ETL again with nothing changed: every step skipped, the published files left as they are
         rerun, _, _ = child(RERUN_SCRIPT.format(repo=str(REPO), raw=str(raw), wh=str(work / "wh")))
+        flow_wall = prefect_etl(raw, work) if args.prefect else None
         copy_s = (copy1["seconds"] + copy2["seconds"]) / 2
         total = etl["etl_s"] + etl["export_s"]
         mats = {p.name: p.stat().st_size / 1e6 for p in (work / "wh" / "mat").glob("*.mat")}
@@ -196,6 +250,10 @@ def main() -> None:
         print(f"re-run with nothing changed: {rerun['seconds']:.1f} s, {len(rerun['skipped'])} of "
               f"{len(rerun['steps'])} steps skipped, ngsim.duckdb rewritten: {rerun['db_rewritten']}")
         print("  .mat sizes (MB): " + ", ".join(f"{k} {v:,.1f}" for k, v in sorted(mats.items())))
+        if flow_wall is not None:
+            print(f"ngsim etl (the Prefect flow, warm server, from the command line): {flow_wall:.1f} s wall, against "
+                  f"the run_etl child's {etl_wall - etl['export_s']:.1f} s without the export "
+                  f"(+{flow_wall - (etl_wall - etl['export_s']):.1f} s)")
         ratio = total / copy_s
         print(f"RATIO (ETL + export) / copy = {ratio:.2f}  [goal <= 2]")
         print(f"checks: ratio<=2 {'OK' if ratio <= 2 else 'FAIL'}; peak RSS<=6GB {'OK' if etl_rss <= 6 else 'FAIL'}")
