@@ -41,6 +41,15 @@ Last measured (2 cores, `flock /work/coord/timing.lock .venv/bin/python bench/et
   * session start db3eb74, load 1.40 / 2.51: ETL 65.0 s + export 8.2 s vs copy 21.2 s (20.4 / 22.1 s): ratio
     3.45, peak RSS 3.17 GB.
   ETL + export 73.1 -> 60.2 s (-18 %); the goal (<= 2) is still not met.
+- 2026-12-17 05:46-06:02, bytecode reused, `--raw warehouse/bench/raw-fhwa-txt-15min-seed0`, NOT quiet (other
+  members' nice-19 jobs; the two runs are not comparable with each other):
+  * bd38a97, load 0.73 before / 7.11 after: ETL 44.1 s + export 8.8 s vs copy 22.2 s (23.3 / 21.2 s): ratio
+    2.38, peak RSS 3.23 GB; re-run 2.5 s.
+  * 3add6b0 with 368e2e3's ingest (parsed frames loaded from memory, constant columns as SQL parameters), load
+    11.60 / 12.62: ETL 43.6 s + export 6.1 s vs copy 23.0 s (24.1 / 21.9 s): ratio 2.16, peak RSS 3.12 GB;
+    re-run 2.2 s.
+  The ingest step alone, alternating in one window (three pairs, load 9.1-11.0, /tmp/etl13/ingab.py): bd38a97
+  19.58 / 17.68 / 18.31 s, 368e2e3 16.64 / 16.36 / 15.87 s.
 """
 
 from __future__ import annotations
