@@ -46,7 +46,7 @@ from scipy.special import erfinv as _erfinv
 from pipelines.synth.model import FT, draw_vehicles, idm, min_jerk
 from pipelines.synth.sites import Period, Site
 
-SIM_VERSION = "2.4"
+SIM_VERSION = "2.5"
 """The traffic model's version, written to the sidecar: bump it whenever the simulated traffic changes
 (2.0: recording window from the first frame, stochastic car following, stop-and-go bottleneck, s1 gaps,
 heterogeneous desired speeds, log-normal lane-change durations; frame.py's measurement-error model.
@@ -68,7 +68,11 @@ time gap (replaced in 2.4), I-80's lane 1 for HOV vehicles only.
 MERGE_RELAX_LAG0 = 0.3 of it), not its whole desired gap (which also shrank its standstill gap and its braking for
 a closing speed); on a site with an HOV-only lane (I-80) a discretionary move to the right costs half as much
 (HOV_SITE_RIGHT_PENALTY); the measurement errors' v_Vel staircase steps irregularly over 1-3 frames (2 most often;
-was a fixed 3) and tracking glitches are 0.22/s of 0.62 ft (frame.py)."""
+was a fixed 3) and tracking glitches are 0.22/s of 0.62 ft (frame.py).
+2.5: US-101 off-ramp traffic enters on lane 5 far more often (EXIT_LANE_POWER 3 -> 8), so that fewer exiting
+vehicles cross lanes 1-5 to the right (I-80 rows unchanged by it); the drivers' acceleration noise is set per period
+(sites.Period.acc_noise_sd, read per world): I-80 p2-p3 at 0.1 m/s² (sites.I80_CONGESTED_NOISE; 0.35 elsewhere) and
+I-80 p2's bottleneck cap swinging about 14.5 m/s (was 13.5)."""
 DT = 0.1
 """Time step = NGSIM frame, s (10 Hz)."""
 UPSTREAM_M = 100.0
@@ -83,8 +87,6 @@ RAMP_SPAWN_BEFORE_M = 60.0
 """On-ramp vehicles are inserted this far upstream of the ramp's visible start."""
 WARMUP_S = 120.0
 MAX_DRAIN_S = 900.0
-ACC_NOISE_SD = 0.35
-"""Std of the drivers' acceleration noise, m/s² (faded out below 2 m/s so that stopped vehicles stay put)."""
 ACC_NOISE_TAU_S = 3.0
 NOISE_EVERY = 5
 LC_EVERY = 10
@@ -137,8 +139,14 @@ which do not shrink, and because the merge is measured where the merging vehicle
 after the follower first reacts. Before simulator 2.4 the follower's whole desired gap was scaled by 0.5, which
 also halved its braking for a closing speed; with the time gap alone at 0.5 the accepted lag gap came out at
 1.9-2.4 s on 6-minute I-80 runs (seed 0; facts 1.68 s [1.47, 1.87]), at 0.3 at 1.5-2.0 s (seeds 0-1)."""
-EXIT_LANE_POWER = 3.0
-"""How strongly off-ramp traffic enters on the right-hand lanes (the exit share of main lane k grows as k**power)."""
+EXIT_LANE_POWER = 8.0
+"""How strongly off-ramp traffic enters on the right-hand lanes (the exit share of main lane k grows as k**power).
+US-101's off-ramp diverges ~410-435 m after the section's entry (sites.py): its traffic is mostly in lane 5 by then.
+At 3 (before simulator 2.5) 45 % of the exiting vehicles entered on lanes 1-4, and their moves to the right (0.67
+per exiting vehicle) were about half of the right changes among lanes 1-5, which held US-101's left:right ratio
+at 1.8-2.0 in two of six 15-minute files (seeds 0-1; issue 10 band 2-5); at 8, 16 % enter on lanes 1-4 (0.17 moves
+each) and the ratios are 3.4 / 2.3 / 2.3 and 3.9 / 2.4 / 3.3 (p1 / p2 / p3, seeds 0 / 1). At 6 and 12 US-101 p1
+lost more segment-speed bands (15-minute runs, seeds 0-1). I-80 has no off-ramp: its rows do not change."""
 HOV_TIME_GAP_FACTOR = 0.5
 SYNC_T_FACTOR = 0.1
 """A merging driver's time gap to the vehicle it means to merge behind, as a share of its own T: it closes up to
@@ -410,6 +418,9 @@ class Simulation:
         self.main = arr(lambda g: g.main, np.int64)
         self.hov = arr(lambda g: g.site.hov_lane or -1, np.int64)
         self.right_penalty = arr(lambda g: HOV_SITE_RIGHT_PENALTY if g.site.hov_lane else LEFT_BIAS)
+        # The drivers' acceleration noise std per world, m/s² (sites.Period.acc_noise_sd; faded out below 2 m/s so
+        # that stopped vehicles stay put).
+        self.acc_noise_sd = np.array([x.period.acc_noise_sd for x in ws])
         self.drop_y0 = np.array([x.drop_y[0] for x in ws])
         self.drop_y1 = np.array([x.drop_y[1] for x in ws])
         self.any_drop = any(x.period.drop_ft for x in ws)
@@ -597,7 +608,7 @@ class Simulation:
             xi = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
             rho = np.exp(-NOISE_EVERY * DT / ACC_NOISE_TAU_S)
             S[F_NOISE] = rho * S[F_NOISE] + np.sqrt(1.0 - rho * rho) * xi
-        acc = acc + ACC_NOISE_SD * S[F_NOISE] * np.minimum(v / 2.0, 1.0)
+        acc = acc + self.acc_noise_sd[w] * S[F_NOISE] * np.minimum(v / 2.0, 1.0)
 
         # ---- lane changes (MOBIL), once a second ----
         if step % LC_EVERY == 0 or (step % MERGE_EVERY == 0 and self.any_through_merge):

@@ -208,6 +208,14 @@ US101 = Site(
     ),
 )
 
+I80_CONGESTED_NOISE = 0.1
+"""The drivers' acceleration noise in I-80 p2-p3 (17:00-17:30), m/s² (ACC_NOISE_SD elsewhere). Measured on 15-minute
+files, seeds 0 / 1 (facts §2.1: 6.0 and 5.2 m/s):
+- at ACC_NOISE_SD, space-mean speeds of 4.65 / 4.58 m/s in p2 and 4.42 / 4.71 in p3;
+- at 0.1, with p2's cap swinging about 14.5 m/s instead of 13.5: 6.22 / 5.66 in p2 and 5.06 / 5.29 in p3, p2's
+  downstream 30-s speeds 1.8-12.5 m/s, stopped rows p2 261 / 159, p3 1,128 / 345.
+Lower noise also raises the I-80 left:right ratio (p2 2.64 / 2.72 at 0.35, 4.61 / 5.79 at 0.1; cause not traced)."""
+
 # I-80 eastbound (northbound on the grid), Emeryville, 2005-04-13 (facts §1.2, §2). Six 12-ft lanes (lane 1 HOV),
 # section ~1,650 ft (fact sheet 1,640, observed 1,657). Powell St on-ramp (lane 7) visible from ~220 ft, gore
 # at ~386 ft, acceleration lane ending at ~664 ft; no off-ramp. Main-line inflow 1.2-2.1 veh/s, ramp 0.17-0.26
@@ -242,13 +250,14 @@ I80 = Site(
         # fast phase lets it recover. In full congestion nobody wants to go much faster than the waves let them: the
         # drivers' desired speeds are capped at 16 m/s (v_max; facts §2.2: the downstream 30-s speeds top out at 10.1
         # m/s; with 24 m/s the vehicles sped up to 14-15 m/s in the section's last 100 m, upstream of the capped
-        # stretch).
+        # stretch). In p2-p3 the drivers' acceleration noise is I80_CONGESTED_NOISE, and p2's cap swings about 14.5
+        # m/s (was 13.5).
         _period("i-80", 0, _pdt(2005, 4, 13, 16, 0), 63.9, 12, (2.3, 2.3, 2.3), 0.26,
                 ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.047, 0.9, 24.0, (7.5, 240.0, 13.0)),
         _period("i-80", 1, _pdt(2005, 4, 13, 17, 0), 30.4, 27, (2.2, 2.2, 2.2), 0.3,
-                ((0, 13.5, 1.0), (900, 13.0, 1.0)), 0.038, 1.05, 16.0, (15.0, 260.0, 14.0)),
+                ((0, 14.5, 1.0), (900, 14.0, 1.0)), 0.038, 1.05, 16.0, (15.0, 260.0, 14.0), noise=I80_CONGESTED_NOISE),
         _period("i-80", 2, _pdt(2005, 4, 13, 17, 15), 45.0, 1813, (2.2, 2.2, 2.2), 0.3,
-                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.027, 1.15, 16.0, (15.0, 260.0, 13.5)),
+                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.027, 1.15, 16.0, (15.0, 260.0, 13.5), noise=I80_CONGESTED_NOISE),
     ),
     hov_lane=1,
 )

@@ -46,12 +46,14 @@ def test_speeds_and_densities(frames):
     # facts §2.1/§2.2; tolerance: speeds ±20 % (the facts band is ±10 %; US-101 p1 -30/+40 %: its first minutes run
     # fast downstream of the merge (facts §2.2, minutes 0-5: 14.6-17.9 m/s in segments 3-4), its breakdown comes
     # at ~750-810 s, and a 3-minute file's free drain is a large share of it; simulator 2.3 gives 15.0-15.8 m/s on
-    # seeds 0-1, so the +30 % of simulator 2.2, which had a queue at the end of the auxiliary lane, was widened),
-    # densities ±35 %
+    # seeds 0-1, so the +30 % of simulator 2.2, which had a queue at the end of the auxiliary lane, was widened;
+    # I-80 p2 -20/+30 %: a 3-minute file holds less than one 260-s cycle of its stop-and-go, and since simulator
+    # 2.5 (acceleration noise 0.1 m/s², cap about 14.5 m/s) it reads 7.40 / 5.14 / 4.88 m/s at seeds 0 / 1 / 2
+    # against 6.22 / 5.66 at 15 minutes, seeds 0 / 1; 2.4 read 5.28 here), densities ±35 %
     us = realism.period_results(frames["us-101"], "us-101", 0)
     i80 = realism.period_results(frames["i-80"], "i-80", 1)
     assert 11.8 * 0.7 <= _value(us, "space-mean speed") <= 11.8 * 1.4
-    assert 6.0 * 0.8 <= _value(i80, "space-mean speed") <= 6.0 * 1.2
+    assert 6.0 * 0.8 <= _value(i80, "space-mean speed") <= 6.0 * 1.3
     assert 39 * 0.65 <= _value(us, "density") <= 39 * 1.35
     assert 52 * 0.65 <= _value(i80, "density") <= 52 * 1.35
 
@@ -100,6 +102,23 @@ def test_lane_changes(frames):
     assert _value(i80, "discretionary changes (lanes 1-5) per vehicle-km") >= 0.08
     # facts §4.1: ~483 one-sample flickers per million rows in US-101 p1 (tolerance: 150-1,000)
     assert 150 <= _value(us, "one-sample Lane_ID flicker per million rows") <= 1000
+
+
+def test_us101_exiting_traffic_enters_on_the_right(frames):
+    # US-101's off-ramp diverges ~410-435 m after the section's entry: the vehicles bound for it mostly enter on lane 5
+    # (sim.EXIT_LANE_POWER), so that their moves to the right do not make up half of the right changes among lanes
+    # 1-5 (issue 10: left:right about 3.5; with simulator 2.4's power 3 US-101 p3 gave 1.95 at 15 minutes, seed 0).
+    # On this run (the vehicles that reach the off-ramp, lane 8, and were first recorded at the upstream end):
+    # simulator 2.4: 71 % of them on lane 5 and 10 confirmed right changes of theirs among lanes 1-5; 2.5: 96 % and 2.
+    # Tolerance: at least 88 % (seed 1: 81 % against 93 %) and at most 5 changes.
+    df = frames["us-101"]
+    exiters = df.filter(pl.col("lane_id") == 8)["vehicle_id"].unique().implode()
+    entered = realism.first_rows(df).filter(pl.col("vehicle_id").is_in(exiters) & (pl.col("local_y") < 60))
+    assert entered.height >= 20, entered.height
+    assert (entered["lane_id"] == 5).mean() >= 0.88, entered["lane_id"].value_counts()
+    right = realism.confirmed_changes(df).filter(
+        pl.col("vehicle_id").is_in(exiters) & (pl.col("to_lane") == pl.col("from_lane") + 1) & (pl.col("to_lane") <= 5))
+    assert right.height <= 5, right
 
 
 def test_gaps_and_spacing(frames):
