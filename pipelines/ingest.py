@@ -116,10 +116,6 @@ class ParsedFile:
         """The file's raw.trajectories rows, every column in RAW_COLUMNS order: ``varying`` with the constants."""
         return _with_constants(self.varying.lazy(), self.constants)
 
-    @property
-    def rows(self) -> pl.DataFrame:
-        return self.table_rows().collect()
-
 
 @dataclass
 class IngestPlan:

@@ -24,7 +24,7 @@ def test_parsed_schema_is_raw_trajectory_less_only_the_key_check():
 @pytest.fixture
 def parsed_rows(tmp_path) -> pl.DataFrame:
     path = write_txt(tmp_path / download_name(2), sample_rows(2, vehicles=3, frames=5))
-    rows = parse_file(path).rows
+    rows = parse_file(path).table_rows().collect()
     RawTrajectory.validate(rows)  # what parse_file wrote passes the full schema, key check included
     return rows
 

@@ -72,7 +72,7 @@ def test_mixed_locations_keep_only_the_freeway_rows(tmp_path):
     assert dict(p.skipped_locations) == {"lankershim": 1, "peachtree": 5}
     assert (p.rows_read, p.rows_skipped, p.rows_loaded, p.rows_rejected) == (14, 6, 8, 0)
     assert p.dataset_ids == (1, 4)
-    out = p.rows
+    out = p.table_rows().collect()
     assert out["location"].to_list() == ["us-101"] * 3 + ["i-80"] * 2 + ["us-101"] * 3
     assert out["line_number"].to_list() == [2, 3, 4, 5, 6, 7, 8, 9]
     assert out["space_headway"].to_list()[6] == 1234.5  # quoted "1,234.50"

@@ -46,7 +46,7 @@ def test_the_ddl_in_sql_raw_follows_the_column_contracts(table, contract):
 @pytest.fixture
 def parsed(tmp_path):
     path = write_txt(tmp_path / download_name(4), sample_rows(4))
-    return parse_file(path).rows
+    return parse_file(path).table_rows().collect()
 
 
 def test_parsed_rows_pass(parsed):
@@ -81,13 +81,13 @@ def test_a_files_constant_columns_are_carried_as_values_and_checked(tmp_path):
     combined = parse_file(write_datagov(tmp_path / "combined.csv", [(sample_rows(2, vehicles=2), "us-101"),
                                                                      (sample_rows(6, vehicles=2), "i-80")]))
     assert combined.constants == (("source_file", "combined.csv"),)  # dataset, location and period vary
-    assert combined.rows["dataset_id"].unique().sort().to_list() == [2, 6]
+    assert combined.table_rows().collect()["dataset_id"].unique().sort().to_list() == [2, 6]
     # a column said to be constant that is not: refused, naming the file and the column
-    rows = p.rows.with_columns(pl.when(pl.col("line_number") == 3).then(pl.lit("us-101"))
+    rows = p.table_rows().collect().with_columns(pl.when(pl.col("line_number") == 3).then(pl.lit("us-101"))
                                .otherwise(pl.col("location")).alias("location"))
     with pytest.raises(IngestError, match="trajectories-0400-0415.txt: the parsed rows' column location holds other"):
         _split_constants(rows, path.name, [c for c in RAW_COLUMNS if c not in ZONE_COLUMNS], 4)
-    rows = p.rows.with_columns(pl.when(pl.col("line_number") == 2).then(pl.lit(3, pl.Int16))
+    rows = p.table_rows().collect().with_columns(pl.when(pl.col("line_number") == 2).then(pl.lit(3, pl.Int16))
                                .otherwise(pl.col("movement")).alias("movement"))
     with pytest.raises(IngestError, match="column movement holds other values than None"):
         _split_constants(rows, path.name, [c for c in RAW_COLUMNS if c not in ZONE_COLUMNS], 4)

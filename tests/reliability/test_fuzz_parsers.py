@@ -46,7 +46,7 @@ def _clean_file(folder: Path, layout: str) -> Path:
 
 
 def _rows(path: Path) -> pl.DataFrame:
-    return parse_file(path, EtlConfig()).rows.sort("line_number")
+    return parse_file(path, EtlConfig()).table_rows().collect().sort("line_number")
 
 
 def _split_fields(line: bytes, layout: str) -> list[bytes]:
