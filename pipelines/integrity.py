@@ -89,20 +89,22 @@ def table_checksums(con: duckdb.DuckDBPyConnection) -> dict[str, dict]:
 
 _VERIFIED: dict[tuple, str] = {}
 """sha256 of the published split files :func:`file_problem` found as their manifest records them, by
-:func:`_identity`: the split repair hard-links those files into the version it publishes (same inode, size and
-mtime) and takes them as verified instead of hashing them again (:func:`verified_before`). Emptied by each run's
+:func:`_identity`: the split repair takes such a file as verified, without hashing it again, when its identity is
+unchanged just before it links it into the version it publishes (:func:`verified_before`). Emptied by each run's
 check of the published files (:func:`published_damage`), so no entry outlives the run that made it."""
 
 
 def _identity(path: Path) -> tuple:
-    """What a hard link shares with the file it names, and any write changes: device, inode, size, mtime (ns).
-    Not the ctime, which the link itself changes."""
-    st = path.stat()
-    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+    """What identifies one version of a file's content: device, inode, size, mtime and ctime (ns). Any write
+    changes the ctime, and so does setting the mtime back (``touch -r``, ``os.utime``); no user command sets the
+    ctime back."""
+    st = path.lstat()
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
 
 
 def verified_before(path: Path, want: dict) -> bool:
-    """True when ``path`` is a file verified in this run with the sha256 and size of ``want`` and not written since."""
+    """True when ``path`` is a file verified in this run with the sha256 and size of ``want`` and not changed since
+    (the same :func:`_identity`: a hard link to it changes its ctime, so ask before linking)."""
     try:
         identity = _identity(path)
     except OSError:
@@ -251,7 +253,7 @@ def file_problem(path: Path, want: dict, contents: bool = True) -> str | None:
     if st.st_size != want.get("bytes"):
         return f"{path} has {st.st_size:,} bytes, the manifest says {want.get('bytes'):,}"
     if contents:
-        identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
         if file_sha256(path) != want.get("sha256"):
             return f"{path}: its sha256 differs from the manifest's (the file was changed)"
         if _identity(path) == identity:  # not written while it was read

@@ -321,9 +321,9 @@ def repair_outputs(db_path: Path, warehouse: Warehouse, version: str, manifest_b
     (:meth:`schemas.warehouse.Warehouse.publish_splits`). A sound file is hard-linked into the staged folder
     only when its published name is its only one and lies inside the version folder (:func:`own_file`), else
     copied, so that no published file shares its inode with a file elsewhere. Every staged file is then checked
-    once against the manifest: a linked one that this run verified already (same inode, size and mtime,
-    :func:`pipelines.integrity.verified_before`) is not hashed again, any other is hashed; a kept one that
-    differs is written again too. A file written again must have the
+    once against the manifest: a linked one whose published file this run verified already and is unchanged
+    just before the link (same inode, size, mtime and ctime, :func:`pipelines.integrity.verified_before`) is
+    not hashed again, any other is hashed; a kept one that differs is written again too. A file written again must have the
     sha256 and size that the manifest records for it: it is then byte for byte the file that was validated when
     the version was first published, so it is not validated again. None (nothing published) when one differs:
     the caller publishes the version whole, with a new manifest."""
@@ -334,14 +334,16 @@ def repair_outputs(db_path: Path, warehouse: Warehouse, version: str, manifest_b
     staged = _staged_folder(warehouse, version)
     try:
         kept = sorted(set(expected) - damaged)
+        trusted = set()  # linked, and verified by this run's check with nothing changed since
         for rel in kept:
             (staged / rel).parent.mkdir(exist_ok=True)
             if own_file(published / rel, published):
+                if verified_before(published / rel, expected[rel]):
+                    trusted.add(rel)
                 link_or_copy(published / rel, staged / rel)
             else:
                 shutil.copyfile(published / rel, staged / rel)
-        changed = {rel for rel in kept
-                   if not verified_before(staged / rel, expected[rel]) and file_checksum(staged / rel) != expected[rel]}
+        changed = {rel for rel in kept if rel not in trusted and file_checksum(staged / rel) != expected[rel]}
         for rel in changed:
             (staged / rel).unlink()
         rewrite = damaged | changed

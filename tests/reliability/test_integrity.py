@@ -408,6 +408,31 @@ def test_a_repair_hashes_each_sound_split_file_once(warehouse_copy, sim_raw, cod
 
 
 @pytest.mark.slow
+def test_a_sound_file_changed_after_the_check_with_its_mtime_set_back_is_written_again(warehouse_copy, sim_raw,
+                                                                                       code_root, monkeypatch):
+    """The repair takes a file the run's check verified as sound only when nothing changed it since: one byte of
+    val/samples.parquet flipped in place after the check, its size kept and its mtime set back, is hashed again
+    and written again (review s19 #1: 8aabf9c kept it and reported it kept as published)."""
+    wh = Warehouse(warehouse_copy)
+    folder = wh.current_splits()
+    _flip_byte(folder / "train" / "tracks.parquet", 200)
+    victim = folder / "val" / "samples.parquet"
+    real = pipelines.integrity.split_repair
+
+    def tamper_then_repair(w, version):
+        st = victim.stat()
+        _flip_byte(victim, 5000)
+        os.utime(victim, ns=(st.st_atime_ns, st.st_mtime_ns))
+        return real(w, version)
+
+    monkeypatch.setattr(pipelines.integrity, "split_repair", tamper_then_repair)
+    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
+    notes = [r for r in result.reports if r.stage == PUBLISH][0].notes
+    assert "written again: val/samples.parquet" in notes and "written again: train/tracks.parquet" in notes, notes
+    assert verify_warehouse(warehouse_copy).ok
+
+
+@pytest.mark.slow
 def test_a_repair_shares_no_inode_with_a_file_outside_the_version_folder(warehouse_copy, sim_raw, code_root, tmp_path):
     """train/ a symbolic link to correct copies outside the warehouse, a user's own hard link to test/vehicles.parquet,
     and one flipped byte in val/tracks.parquet: the symlinked folder is damage ("not a folder"), and after the
