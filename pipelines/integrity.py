@@ -95,9 +95,12 @@ check of the published files (:func:`published_damage`), so no entry outlives th
 
 
 def _identity(path: Path) -> tuple:
-    """What identifies one version of a file's content: device, inode, size, mtime and ctime (ns). Any write
-    changes the ctime, and so does setting the mtime back (``touch -r``, ``os.utime``); no user command sets the
-    ctime back."""
+    """What identifies one version of a file's content: device, inode, size, mtime and ctime (ns). On a local
+    file system any write changes the ctime, and so does setting the mtime back (``touch -r``, ``os.utime``); no
+    user command sets the ctime back. Not covered: a write in the instant between the check
+    (:func:`verified_before`) and the link that follows it, and file systems whose ctime is not maintained or
+    whose attributes are served from a cache (some network and FUSE/SMB mounts; NFS may serve cached attributes
+    for up to ``acregmax`` after another client's write): there a changed file can keep its identity."""
     st = path.lstat()
     return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
 
@@ -268,7 +271,9 @@ def split_repair(wh: Warehouse, version: str) -> tuple[bytes, set[str]] | None:
     checksums. None when the version must be published whole (a damaged pointer or manifest, another version
     published). The files named are those missing, of another type or size, or in a split folder that is not a
     real folder; their contents are not hashed here: :func:`pipelines.publish.repair_outputs` hashes every file
-    it keeps once, after linking it, and writes again those that differ."""
+    it keeps once after staging it, except a hard-linked one that this run's check hashed and whose identity
+    (device, inode, size, mtime, ctime: :func:`verified_before`) is unchanged just before the link, and writes
+    again those that differ."""
     try:
         folder = wh.current_splits()
         manifest_bytes = (folder / "manifest.json").read_bytes()
