@@ -10,9 +10,11 @@ nothing changed (its time, the steps skipped, and whether ngsim.duckdb was rewri
 Goal (issue 11): ETL + export <= 2x the copy, peak RSS <= 6 GB.
 ``--prefect``: also the path a user runs, ``ngsim etl`` from the command line (the ngsim-etl Prefect flow) into a
 fresh warehouse, against a warm Prefect server: one is started first (untimed, its own PREFECT_HOME, on 127.0.0.1)
-and named by PREFECT_API_URL. Printed beside the ETL child's wall (both include the interpreter and the imports);
-off by default, so the headline ratio stays the plain run_etl's, comparable with every figure below.
-The 1-minute load average is printed before and after (the machine is shared).
+and named by PREFECT_API_URL. Printed beside the ETL child's wall (both include the interpreter and the imports),
+with the ``ngsim etl`` process's peak RSS (``os.wait4``) and the load average before and after this part; off by
+default, so the headline ratio stays the plain run_etl's, comparable with every figure below.
+The 1-minute load average is printed before and after the headline runs (the machine is shared); with
+``--prefect`` the "after" is read before the Prefect part starts.
 
 Bytecode: the children run as Python runs on a user's machine by default, writing and reusing compiled bytecode:
 PYTHONDONTWRITEBYTECODE is removed from their environment and PYTHONPYCACHEPREFIX points at one folder owned by
@@ -150,11 +152,12 @@ CHILD_ENV: dict[str, str] = {}
 """The children's environment: this one with bytecode written and reused under the bench's own folder (main)."""
 
 
-def child(code: str) -> tuple[dict, float, float]:
-    """Runs ``code`` in a fresh interpreter; returns its last JSON line, wall seconds and its own peak RSS (GB,
-    ``ru_maxrss`` of the child itself, which reports it)."""
+def child(code: str, env: dict[str, str] | None = None) -> tuple[dict, float, float]:
+    """Runs ``code`` in a fresh interpreter (environment ``env``, default :data:`CHILD_ENV`); returns its last JSON
+    line, wall seconds and its own peak RSS (GB, ``ru_maxrss`` of the child itself, which reports it)."""
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=CHILD_ENV or None)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env or CHILD_ENV or None)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         sys.exit(f"child failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
@@ -162,13 +165,13 @@ def child(code: str) -> tuple[dict, float, float]:
     return out, wall, out["rss_kb"] / 1024**2
 
 
-def prefect_etl(raw: Path, work: Path) -> float:
-    """Wall seconds of ``ngsim etl --raw raw --warehouse work/wh-flow`` against a Prefect server started here first
-    (untimed) and stopped after."""
+def prefect_etl(raw: Path, work: Path) -> tuple[float, float]:
+    """Wall seconds and peak RSS (GB, ``ru_maxrss`` from ``os.wait4`` on it) of ``ngsim etl --raw raw --warehouse
+    work/wh-flow`` against a Prefect server started here first (untimed) and stopped after."""
     home = work / "prefect-home"
     env = {k: v for k, v in CHILD_ENV.items() if k not in ("PREFECT_API_URL", "PREFECT_PROFILE")}
     env["PREFECT_HOME"] = str(home)
-    child(PREFECT_WARMUP.format(repo=str(REPO)))  # untimed: compiles the flow's imports (Prefect) into --pycache
+    child(PREFECT_WARMUP.format(repo=str(REPO)), env)  # untimed: compiles the flow's imports (Prefect) into --pycache
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
@@ -186,14 +189,18 @@ def prefect_etl(raw: Path, work: Path) -> float:
                 if server.poll() is not None or time.perf_counter() - started > 600:
                     sys.exit(f"the Prefect server did not start; see {work / 'prefect-server.log'}")
                 time.sleep(0.5)
-        t0 = time.perf_counter()
-        proc = subprocess.run([str(REPO / ".venv" / "bin" / "ngsim"), "etl", "--raw", str(raw), "--warehouse",
-                               str(work / "wh-flow")], env={**env, "PREFECT_API_URL": url}, capture_output=True,
-                              text=True)
-        wall = time.perf_counter() - t0
-        if proc.returncode != 0:
-            sys.exit(f"ngsim etl failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
-        return wall
+        with open(work / "ngsim-etl.out", "w") as out, open(work / "ngsim-etl.err", "w+") as err:
+            t0 = time.perf_counter()
+            proc = subprocess.Popen([str(REPO / ".venv" / "bin" / "ngsim"), "etl", "--raw", str(raw), "--warehouse",
+                                     str(work / "wh-flow")], env={**env, "PREFECT_API_URL": url}, stdout=out,
+                                    stderr=err)
+            _, status, usage = os.wait4(proc.pid, 0)  # its own rusage, which subprocess.run does not return
+            wall = time.perf_counter() - t0
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            if proc.returncode != 0:
+                err.seek(0)
+                sys.exit(f"ngsim etl failed ({proc.returncode}):\n{err.read()[-4000:]}")
+        return wall, usage.ru_maxrss / 1024**2
     finally:
         server.terminate()
         server.wait(60)
@@ -241,7 +248,9 @@ def main() -> None:
                                                         out=str(work / "copy2.parquet"), fmt=args.format))
         # the same ETL again with nothing changed: every step skipped, the published files left as they are
         rerun, _, _ = child(RERUN_SCRIPT.format(repo=str(REPO), raw=str(raw), wh=str(work / "wh")))
-        flow_wall = prefect_etl(raw, work) if args.prefect else None
+        load_after = os.getloadavg()[0]  # before the Prefect part, whose server's services run in the background
+        flow_wall, flow_rss = prefect_etl(raw, work) if args.prefect else (None, None)
+        load_flow = os.getloadavg()[0]
         copy_s = (copy1["seconds"] + copy2["seconds"]) / 2
         total = etl["etl_s"] + etl["export_s"]
         mats = {p.name: p.stat().st_size / 1e6 for p in (work / "wh" / "mat").glob("*.mat")}
@@ -262,11 +271,12 @@ def main() -> None:
         if flow_wall is not None:
             print(f"ngsim etl (the Prefect flow, warm server, from the command line): {flow_wall:.1f} s wall, against "
                   f"the run_etl child's {etl_wall - etl['export_s']:.1f} s without the export "
-                  f"(+{flow_wall - (etl_wall - etl['export_s']):.1f} s)")
+                  f"(+{flow_wall - (etl_wall - etl['export_s']):.1f} s), peak RSS {flow_rss:.2f} GB; load average "
+                  f"(1 min) {load_after:.2f} before this part, {load_flow:.2f} after")
         ratio = total / copy_s
         print(f"RATIO (ETL + export) / copy = {ratio:.2f}  [goal <= 2]")
         print(f"checks: ratio<=2 {'OK' if ratio <= 2 else 'FAIL'}; peak RSS<=6GB {'OK' if etl_rss <= 6 else 'FAIL'}")
-        print(f"load average (1 min): {load_before:.2f} before, {os.getloadavg()[0]:.2f} after, {os.cpu_count()} cores")
+        print(f"load average (1 min): {load_before:.2f} before, {load_after:.2f} after, {os.cpu_count()} cores")
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
