@@ -176,35 +176,35 @@ def prefect_etl(raw: Path, work: Path) -> tuple[float, float]:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     url = f"http://127.0.0.1:{port}/api"
-    log = open(work / "prefect-server.log", "w")
-    server = subprocess.Popen([str(REPO / ".venv" / "bin" / "prefect"), "server", "start", "--host", "127.0.0.1",
-                               "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT)
-    try:
-        started = time.perf_counter()
-        while True:
-            try:
-                urllib.request.urlopen(url + "/health", timeout=2).close()
-                break
-            except OSError:
-                if server.poll() is not None or time.perf_counter() - started > 600:
-                    sys.exit(f"the Prefect server did not start; see {work / 'prefect-server.log'}")
-                time.sleep(0.5)
-        with open(work / "ngsim-etl.out", "w") as out, open(work / "ngsim-etl.err", "w+") as err:
-            t0 = time.perf_counter()
-            proc = subprocess.Popen([str(REPO / ".venv" / "bin" / "ngsim"), "etl", "--raw", str(raw), "--warehouse",
-                                     str(work / "wh-flow")], env={**env, "PREFECT_API_URL": url}, stdout=out,
-                                    stderr=err)
-            _, status, usage = os.wait4(proc.pid, 0)  # its own rusage, which subprocess.run does not return
-            wall = time.perf_counter() - t0
-            proc.returncode = os.waitstatus_to_exitcode(status)
-            if proc.returncode != 0:
-                err.seek(0)
-                sys.exit(f"ngsim etl failed ({proc.returncode}):\n{err.read()[-4000:]}")
-        return wall, usage.ru_maxrss / 1024**2
-    finally:
-        server.terminate()
-        server.wait(60)
-        log.close()
+    with open(work / "prefect-server.log", "w") as log:
+        server = subprocess.Popen([str(REPO / ".venv" / "bin" / "prefect"), "server", "start", "--host", "127.0.0.1",
+                                   "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            started = time.perf_counter()
+            while True:
+                try:
+                    urllib.request.urlopen(url + "/health", timeout=2).close()
+                    break
+                except OSError:
+                    if server.poll() is not None or time.perf_counter() - started > 600:
+                        sys.exit(f"the Prefect server did not start; see {work / 'prefect-server.log'}")
+                    time.sleep(0.5)
+            with open(work / "ngsim-etl.out", "w") as out, open(work / "ngsim-etl.err", "w+") as err:
+                t0 = time.perf_counter()
+                proc = subprocess.Popen([str(REPO / ".venv" / "bin" / "ngsim"), "etl", "--raw", str(raw),
+                                         "--warehouse", str(work / "wh-flow")],
+                                        env={**env, "PREFECT_API_URL": url}, stdout=out, stderr=err)
+                _, status, usage = os.wait4(proc.pid, 0)  # its own rusage, which subprocess.run does not return
+                wall = time.perf_counter() - t0
+                # os.wait4 reaped the child: record its status, or Popen.__del__ would take it as still running
+                proc.returncode = os.waitstatus_to_exitcode(status)
+                if proc.returncode != 0:
+                    err.seek(0)
+                    sys.exit(f"ngsim etl failed ({proc.returncode}):\n{err.read()[-4000:]}")
+            return wall, usage.ru_maxrss / 1024**2
+        finally:
+            server.terminate()
+            server.wait(60)
 
 
 def main() -> None:
@@ -249,8 +249,10 @@ def main() -> None:
         # the same ETL again with nothing changed: every step skipped, the published files left as they are
         rerun, _, _ = child(RERUN_SCRIPT.format(repo=str(REPO), raw=str(raw), wh=str(work / "wh")))
         load_after = os.getloadavg()[0]  # before the Prefect part, whose server's services run in the background
-        flow_wall, flow_rss = prefect_etl(raw, work) if args.prefect else (None, None)
-        load_flow = os.getloadavg()[0]
+        flow_wall, flow_rss, load_flow = None, None, None
+        if args.prefect:
+            flow_wall, flow_rss = prefect_etl(raw, work)
+            load_flow = os.getloadavg()[0]
         copy_s = (copy1["seconds"] + copy2["seconds"]) / 2
         total = etl["etl_s"] + etl["export_s"]
         mats = {p.name: p.stat().st_size / 1e6 for p in (work / "wh" / "mat").glob("*.mat")}
@@ -269,9 +271,10 @@ def main() -> None:
               f"{len(rerun['steps'])} steps skipped, ngsim.duckdb rewritten: {rerun['db_rewritten']}")
         print("  .mat sizes (MB): " + ", ".join(f"{k} {v:,.1f}" for k, v in sorted(mats.items())))
         if flow_wall is not None:
+            etl_wall_no_export = etl_wall - etl["export_s"]
             print(f"ngsim etl (the Prefect flow, warm server, from the command line): {flow_wall:.1f} s wall, against "
-                  f"the run_etl child's {etl_wall - etl['export_s']:.1f} s without the export "
-                  f"(+{flow_wall - (etl_wall - etl['export_s']):.1f} s), peak RSS {flow_rss:.2f} GB; load average "
+                  f"the run_etl child's {etl_wall_no_export:.1f} s without the export "
+                  f"(+{flow_wall - etl_wall_no_export:.1f} s), peak RSS {flow_rss:.2f} GB; load average "
                   f"(1 min) {load_after:.2f} before this part, {load_flow:.2f} after")
         ratio = total / copy_s
         print(f"RATIO (ETL + export) / copy = {ratio:.2f}  [goal <= 2]")

@@ -32,7 +32,7 @@ from pipelines import audit, integrity
 from pipelines.config import EtlConfig
 from pipelines.integrity import DATA_VERSION_CHARS, INTEGRITY_SQL, META_TABLE, PUBLISH
 from pipelines.ingest import (
-    RAW_SQL, ParsedFile, forget_raw_digests, load_parsed, parse_files, plan_ingest, prefetch_raw_digests,
+    RAW_SQL, forget_raw_digests, load_parsed, parse_files, plan_ingest, prefetch_raw_digests,
     raw_file_sha256,
 )
 from pipelines.memory import tune_process_memory
@@ -140,11 +140,8 @@ def cached_reports(db_path: Path, name: str, key: str) -> list[StageReport] | No
 
 
 # -- the steps -------------------------------------------------------------------------------------------
-def plain_parse_all(files: list[Path], config: EtlConfig) -> list[ParsedFile]:
-    return parse_files(files, config)  # one file per core at a time, on threads
-
-
-def ingest_step(files: list[Path], db_path: Path, config: EtlConfig, key: str, parse_all=plain_parse_all,
+def ingest_step(files: list[Path], db_path: Path, config: EtlConfig, key: str,
+                parse_all=parse_files,  # one file per core, on threads
                 load=load_parsed) -> StepResult:
     """raw.*: of ``files`` (the raw folder's listing, :func:`pipelines.rawfolder.list_raw_files`), the new
     and changed ones parsed (``parse_all``, possibly in parallel) and loaded by one writer (``load``); files
@@ -156,7 +153,7 @@ def ingest_step(files: list[Path], db_path: Path, config: EtlConfig, key: str, p
     plan = plan_ingest(files, db_path, config)
     parsed = parse_all(plan.to_parse, config) if plan.to_parse else []  # frames in memory, no work files
     loaded = load(db_path, parsed, plan.names)
-    del parsed
+    del parsed  # frees the parsed frames (GBs at full scale) before datasets_report/audit_step: lower peak memory
     by_file = {r.stage: r for r in loaded + plan.unchanged}
     reports = [by_file.pop(f"ingest:{n}") for n in plan.names if f"ingest:{n}" in by_file]
     reports += list(by_file.values())

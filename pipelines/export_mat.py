@@ -50,8 +50,9 @@ MI_COMPRESSED = 15
 MX_SINGLE_CLASS = 7
 MAX_ELEMENT_BYTES = 2**32 - 1  # byte counts in element tags are uint32
 ZLIB_LEVEL = 1
-"""zlib's fastest level, not scipy's default 6: on the full-scale splits it compressed traj 1.9x faster into
-files ~10 % larger, and the float track coordinates 3x faster and slightly smaller."""
+"""zlib's fastest level, not scipy's default 6, for every chunk not marked :class:`HuffmanOnly` (the tracks
+element and the traj coordinates are Huffman-only): on the full-scale splits it compressed traj 1.9x faster into
+files ~10 % larger."""
 HUFFMAN_COLUMNS = ("local_x", "local_y")
 """The traj columns deflated Huffman-only (:class:`HuffmanOnly`): the measured coordinates, noisy float32 bits in
 which string matching finds little. Every other column (ids, frames, lanes, labels, the mostly-zero grid ids)
@@ -165,7 +166,7 @@ COMPRESS_AHEAD = 4
 """Blocks read ahead of the writer: bounds the memory to a few blocks."""
 
 
-def _deflate_block(block: bytes | np.ndarray, strategy: int = zlib.Z_DEFAULT_STRATEGY) -> bytes:
+def _deflate_block(block: bytes | np.ndarray, strategy: int) -> bytes:
     """One block as raw deflate ended by a sync flush: it ends on a byte boundary, so blocks deflated apart
     (each with its own strategy) concatenate into one valid deflate stream (pigz's method)."""
     zipper = zlib.compressobj(ZLIB_LEVEL, zlib.DEFLATED, -zlib.MAX_WBITS, zlib.DEF_MEM_LEVEL, strategy)
@@ -182,9 +183,9 @@ def deflate_stream(chunks: Iterator[Chunk]) -> Iterator[bytes]:
     with ThreadPoolExecutor(max_workers=COMPRESS_THREADS) as pool:
         pending: deque[Future] = deque()
         for chunk in chunks:
-            data = _chunk_data(chunk)
+            data, strategy = ((chunk.data, zlib.Z_HUFFMAN_ONLY) if isinstance(chunk, HuffmanOnly)
+                              else (chunk, zlib.Z_DEFAULT_STRATEGY))
             adler = zlib.adler32(data, adler)
-            strategy = zlib.Z_HUFFMAN_ONLY if isinstance(chunk, HuffmanOnly) else zlib.Z_DEFAULT_STRATEGY
             pending.append(pool.submit(_deflate_block, data, strategy))
             if len(pending) >= COMPRESS_AHEAD:
                 yield pending.popleft().result()

@@ -114,7 +114,9 @@ class ParsedFile:
 
     def table_rows(self) -> pl.LazyFrame:
         """The file's raw.trajectories rows, every column in RAW_COLUMNS order: ``varying`` with the constants."""
-        return _with_constants(self.varying.lazy(), self.constants)
+        return self.varying.lazy().with_columns(
+            pl.lit(v, POLARS_TYPES[RAW_COLUMNS[c]]).alias(c) for c, v in self.constants
+        ).select(list(RAW_COLUMNS))
 
 
 @dataclass
@@ -270,12 +272,6 @@ def _to_contract(rows: pl.DataFrame, name: str) -> pl.DataFrame:
             for c, t in RAW_COLUMNS.items()
         ]
     )
-
-
-def _with_constants(varying: pl.LazyFrame, constants: tuple[tuple[str, object], ...]) -> pl.LazyFrame:
-    return varying.with_columns(
-        pl.lit(v, POLARS_TYPES[RAW_COLUMNS[c]]).alias(c) for c, v in constants
-    ).select(list(RAW_COLUMNS))
 
 
 def _split_constants(rows: pl.DataFrame, name: str, parsed_columns: list[str],
@@ -563,9 +559,9 @@ def load_parsed(db_path: Path, parsed: list[ParsedFile], raw_dir_files: list[str
                 replaced = con.execute(sql_text("queries/ingest_file_rows"), {"file": p.source_file}).fetchall()[0][0]
                 for t in _TABLES:
                     con.execute(f"delete from {t} where source_file = ?", [p.source_file])
-                constants = "".join(f", ?::{RAW_COLUMNS[c]} as {c}" for c, _ in p.constants)
+                constant_sql = "".join(f", ?::{RAW_COLUMNS[c]} as {c}" for c, _ in p.constants)
                 for table, frame, extra, values in (
-                    ("raw.trajectories", p.varying, constants, [v for _, v in p.constants]),
+                    ("raw.trajectories", p.varying, constant_sql, [v for _, v in p.constants]),
                     ("raw.rejects", p.rejects, "", []),
                 ):
                     con.register("parsed_rows", frame)  # read in place through Arrow, not copied

@@ -22,6 +22,7 @@ rebuilt from the raw files, damaged splits are published again).
 from __future__ import annotations
 
 import json
+import os
 import re
 import stat
 from dataclasses import dataclass, field
@@ -91,25 +92,25 @@ _VERIFIED: dict[tuple, str] = {}
 """sha256 of the published split files :func:`file_problem` found as their manifest records them, by
 :func:`_identity`: the split repair takes such a file as verified, without hashing it again, when its identity is
 unchanged just before it links it into the version it publishes (:func:`verified_before`). Emptied by each run's
-check of the published files (:func:`published_damage`), so no entry outlives the run that made it."""
+check of the published files (:func:`published_damage`); an entry stays true as long as its identity holds."""
 
 
-def _identity(path: Path) -> tuple:
+def _identity(st: os.stat_result) -> tuple:
     """What identifies one version of a file's content: device, inode, size, mtime and ctime (ns). On a local
     file system any write changes the ctime, and so does setting the mtime back (``touch -r``, ``os.utime``); no
     user command sets the ctime back. Not covered: a write in the instant between the check
     (:func:`verified_before`) and the link that follows it, and file systems whose ctime is not maintained or
     whose attributes are served from a cache (some network and FUSE/SMB mounts; NFS may serve cached attributes
-    for up to ``acregmax`` after another client's write): there a changed file can keep its identity."""
-    st = path.lstat()
+    for up to ``acregmax`` after another client's write): there a changed file can keep its identity. ``st``:
+    the file's ``lstat()``."""
     return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
 
 
 def verified_before(path: Path, want: dict) -> bool:
-    """True when ``path`` is a file verified in this run with the sha256 and size of ``want`` and not changed since
-    (the same :func:`_identity`: a hard link to it changes its ctime, so ask before linking)."""
+    """True when ``path`` is a file verified (:func:`file_problem`) with the sha256 and size of ``want`` and not
+    changed since (the same :func:`_identity`: a hard link to it changes its ctime, so ask before linking)."""
     try:
-        identity = _identity(path)
+        identity = _identity(path.lstat())
     except OSError:
         return False
     return _VERIFIED.get(identity) == want.get("sha256") and identity[2] == want.get("bytes")
@@ -256,10 +257,10 @@ def file_problem(path: Path, want: dict, contents: bool = True) -> str | None:
     if st.st_size != want.get("bytes"):
         return f"{path} has {st.st_size:,} bytes, the manifest says {want.get('bytes'):,}"
     if contents:
-        identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        identity = _identity(st)
         if file_sha256(path) != want.get("sha256"):
             return f"{path}: its sha256 differs from the manifest's (the file was changed)"
-        if _identity(path) == identity:  # not written while it was read
+        if _identity(path.lstat()) == identity:  # not written while it was read
             _VERIFIED[identity] = want["sha256"]
     return None
 
