@@ -10,7 +10,7 @@ import pytest
 from pandera.errors import SchemaError, SchemaErrors
 
 from ingest.helpers import download_name, ingest, sample_rows, write_datagov, write_txt
-from pipelines.ingest import IngestError, _split_constants, parse_file
+from pipelines.ingest import IngestError, _split_constants, load_parsed, parse_file
 from pipelines.layouts import POLARS_TYPES
 from pipelines.stages.common import sql_text
 from schemas.raw import INGEST_LOG_COLUMNS, RAW_COLUMNS, REJECT_COLUMNS, IngestLog, RawReject, RawTrajectory
@@ -104,8 +104,6 @@ def test_an_implausible_value_stops_the_ingest(tmp_path):
 
 
 def test_load_parsed_refuses_rows_of_another_schema(tmp_path):
-    from pipelines.ingest import load_parsed
-
     path = write_txt(tmp_path / download_name(4), sample_rows(4))
     parsed = parse_file(path)
     parsed = dataclasses.replace(parsed, varying=parsed.varying.with_columns(pl.col("v_class").cast(pl.Int64)))

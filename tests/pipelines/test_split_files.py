@@ -34,8 +34,8 @@ def test_split_files_declare_every_column_required_and_read_back_the_same_rows(t
         out.close()
     schema = pq.read_schema(path)
     assert [(f.name, f.nullable) for f in schema] == [(c, False) for c in TRACK_COLUMNS]
-    back = pl.read_parquet(path)
-    assert back.equals(_tracks(30)) and back.schema == _tracks(30).schema
+    back, want = pl.read_parquet(path), _tracks(30)
+    assert back.equals(want) and back.schema == want.schema
     assert out.rows == 30 and out.by_dataset == {1: 30, 2: 0}
 
 

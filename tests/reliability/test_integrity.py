@@ -361,38 +361,19 @@ def _inodes(folder):
 
 
 @pytest.mark.slow
-def test_a_rerun_whose_only_damage_is_one_split_file_writes_that_file_alone(warehouse_copy, sim_raw, code_root):
+def test_a_rerun_whose_only_damage_is_one_split_file_writes_that_file_alone(warehouse_copy, sim_raw, code_root,
+                                                                             monkeypatch):
     """One flipped byte in train/tracks.parquet and a stray file: the re-run writes that one file again (the
     recorded bytes), keeps the other eight files (same inodes) and the manifest (same bytes), and drops the
-    stray file; before, every file and the manifest were written again."""
+    stray file; before, every file and the manifest were written again. The re-run's check of the published files
+    hashes every file, and the repair that follows links the eight sound ones into the version it publishes
+    without hashing them again (before: each was hashed twice, by the check and by the repair)."""
     wh = Warehouse(warehouse_copy)
     folder = wh.current_splits()
     manifest = (folder / "manifest.json").read_bytes()
     before = _inodes(folder)
     _flip_byte(folder / "train" / "tracks.parquet", 200)
     (folder / "val" / "stray.parquet").write_bytes(b"PAR1")
-    result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
-    folder = wh.current_splits()
-    after = _inodes(folder)
-    assert after["train/tracks.parquet"] != before["train/tracks.parquet"]
-    assert {k: v for k, v in after.items() if k != "train/tracks.parquet"} == {
-        k: v for k, v in before.items() if k != "train/tracks.parquet"}
-    assert (folder / "manifest.json").read_bytes() == manifest
-    assert not (folder / "val" / "stray.parquet").exists()
-    assert verify_warehouse(warehouse_copy).ok
-    publish = [r for r in result.reports if r.stage == PUBLISH]
-    assert "written again: train/tracks.parquet" in publish[0].notes, publish
-    assert [p.name for p in wh.build_dir.iterdir() if not p.name.endswith(".lock")] == []
-
-
-@pytest.mark.slow
-def test_a_repair_hashes_each_sound_split_file_once(warehouse_copy, sim_raw, code_root, monkeypatch):
-    """One flipped byte in train/tracks.parquet: the re-run's check of the published files hashes every file, and
-    the repair that follows links the eight sound ones into the version it publishes without hashing them again
-    (before: each was hashed twice, by the check and by the repair)."""
-    folder = Warehouse(warehouse_copy).current_splits()
-    sound = {rel: ino for rel, ino in _inodes(folder).items() if rel != "train/tracks.parquet"}
-    _flip_byte(folder / "train" / "tracks.parquet", 200)
     real, hashed = pipelines.integrity.file_sha256, []
 
     def counting(path):
@@ -401,10 +382,18 @@ def test_a_repair_hashes_each_sound_split_file_once(warehouse_copy, sim_raw, cod
 
     monkeypatch.setattr(pipelines.integrity, "file_sha256", counting)
     result = run_sequence(sim_raw, warehouse_copy, EtlConfig(), code_root=code_root)
-    assert "written again: train/tracks.parquet" in [r for r in result.reports if r.stage == PUBLISH][0].notes
+    sound = {k: v for k, v in before.items() if k != "train/tracks.parquet"}
     assert {rel: hashed.count(ino) for rel, ino in sound.items()} == {rel: 1 for rel in sound}
-    assert {rel: ino for rel, ino in _inodes(Warehouse(warehouse_copy).current_splits()).items() if rel in sound} == sound
+    folder = wh.current_splits()
+    after = _inodes(folder)
+    assert after["train/tracks.parquet"] != before["train/tracks.parquet"]
+    assert {k: v for k, v in after.items() if k != "train/tracks.parquet"} == sound
+    assert (folder / "manifest.json").read_bytes() == manifest
+    assert not (folder / "val" / "stray.parquet").exists()
     assert verify_warehouse(warehouse_copy).ok
+    publish = [r for r in result.reports if r.stage == PUBLISH]
+    assert "written again: train/tracks.parquet" in publish[0].notes, publish
+    assert [p.name for p in wh.build_dir.iterdir() if not p.name.endswith(".lock")] == []
 
 
 @pytest.mark.slow
