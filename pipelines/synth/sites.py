@@ -144,11 +144,11 @@ class Site:
 
 def _period(site: str, index: int, nominal: datetime, lead_s: float, first_frame: int, demand, ramp, bn, trucks,
             tgf: float = 1.0, v_max: float = 30.0, wave: tuple[float, ...] = (0.0, 180.0), drop_ft=None, drop=(),
-            noise: float = ACC_NOISE_SD):
+            acc_noise_sd: float = ACC_NOISE_SD):
     dataset_id = [k for k, (loc, _, _) in DATASETS.items() if loc == site][index]
     _, label, file_name = DATASETS[dataset_id]
     return Period(index, dataset_id, label, file_name, nominal, lead_s, first_frame, tuple(demand), ramp, bn, trucks,
-                  tgf, v_max, *wave, drop_ft=drop_ft, drop=tuple(drop), acc_noise_sd=noise)
+                  tgf, v_max, *wave, drop_ft=drop_ft, drop=tuple(drop), acc_noise_sd=acc_noise_sd)
 
 
 def _origin(local_xy: tuple[float, float], global_xy: tuple[float, float], heading_deg: float) -> tuple[float, float]:
@@ -251,13 +251,15 @@ I80 = Site(
         # drivers' desired speeds are capped at 16 m/s (v_max; facts §2.2: the downstream 30-s speeds top out at 10.1
         # m/s; with 24 m/s the vehicles sped up to 14-15 m/s in the section's last 100 m, upstream of the capped
         # stretch). In p2-p3 the drivers' acceleration noise is I80_CONGESTED_NOISE, and p2's cap swings about 14.5
-        # m/s (was 13.5).
+        # m/s.
         _period("i-80", 0, _pdt(2005, 4, 13, 16, 0), 63.9, 12, (2.3, 2.3, 2.3), 0.26,
                 ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.047, 0.9, 24.0, (7.5, 240.0, 13.0)),
         _period("i-80", 1, _pdt(2005, 4, 13, 17, 0), 30.4, 27, (2.2, 2.2, 2.2), 0.3,
-                ((0, 14.5, 1.0), (900, 14.0, 1.0)), 0.038, 1.05, 16.0, (15.0, 260.0, 14.0), noise=I80_CONGESTED_NOISE),
+                ((0, 14.5, 1.0), (900, 14.0, 1.0)), 0.038, 1.05, 16.0, (15.0, 260.0, 14.0),
+                acc_noise_sd=I80_CONGESTED_NOISE),
         _period("i-80", 2, _pdt(2005, 4, 13, 17, 15), 45.0, 1813, (2.2, 2.2, 2.2), 0.3,
-                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.027, 1.15, 16.0, (15.0, 260.0, 13.5), noise=I80_CONGESTED_NOISE),
+                ((0, 13.0, 1.0), (900, 12.5, 1.0)), 0.027, 1.15, 16.0, (15.0, 260.0, 13.5),
+                acc_noise_sd=I80_CONGESTED_NOISE),
     ),
     hov_lane=1,
 )
