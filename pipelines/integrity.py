@@ -215,8 +215,7 @@ def verify_splits(folder: Path, manifest: dict | None = None) -> list[str]:
             return [f"{folder / 'manifest.json'} is unreadable ({exc})"]
     if why := manifest_problem(manifest):
         return [f"{folder / 'manifest.json'} is damaged: {why}"]
-    present = [split for split in SPLITS if (folder / split).is_symlink() or (folder / split).exists()]
-    not_folders = {split: why for split in present if (why := folder_problem(folder / split))}
+    not_folders = _split_folders_not_folders(folder)
     problems = list(not_folders.values())
     expected = manifest.get("checksums", {}).get("files")
     if expected is None:  # an older manifest: the files' presence only
@@ -229,6 +228,14 @@ def verify_splits(folder: Path, manifest: dict | None = None) -> list[str]:
         if rel.parts[0] not in not_folders and str(rel) not in expected:
             problems.append(f"{path} is not in the manifest")
     return problems
+
+
+def _split_folders_not_folders(folder: Path) -> dict[str, str]:
+    """{split: what is wrong} for each split folder of version folder ``folder`` that is there (as anything,
+    a broken link included) but is not a real folder. A missing one is left out: its files are reported
+    missing one by one."""
+    return {split: why for split in SPLITS
+            if os.path.lexists(folder / split) and (why := folder_problem(folder / split))}
 
 
 def folder_problem(path: Path) -> str | None:
@@ -294,8 +301,9 @@ def split_repair(wh: Warehouse, version: str) -> tuple[bytes, set[str]] | None:
     if (files is None or set(files) != set(SPLIT_FILES)
             or not all(type(manifest["splits"].get(s, {}).get(c)) is int for s in SPLITS for c in counts)):
         return None
+    not_folders = _split_folders_not_folders(folder)
     return manifest_bytes, {rel for rel, want in files.items()
-                            if folder_problem(folder / Path(rel).parts[0]) or file_problem(folder / rel, want, False)}
+                            if Path(rel).parts[0] in not_folders or file_problem(folder / rel, want, False)}
 
 
 def database_problems(db_path: Path, manifest: dict | None) -> list[str]:
