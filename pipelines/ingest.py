@@ -45,7 +45,7 @@ from pipelines.rawfolder import (
 from pipelines.report import StageReport
 from pipelines.stages.common import connect, sql_text
 from pipelines.versions import code_files, code_hash
-from schemas.headers import MAX_START_DISTANCE_MS, NOMINAL_START, NOMINAL_START_MS, PDT, nearest_period
+from schemas.headers import MAX_START_DISTANCE_MS, NOMINAL_START, PDT, nearest_period
 from schemas.raw import (
     DATASETS,
     FREEWAY_LOCATIONS,

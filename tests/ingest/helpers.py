@@ -12,9 +12,9 @@ import polars as pl
 
 from pipelines import etl
 from pipelines.config import EtlConfig
-from pipelines.ingest import NOMINAL_START_MS
 from pipelines.rawfolder import list_raw_files
 from pipelines.report import StageReport
+from schemas.headers import NOMINAL_START_MS
 from schemas.raw import DATAGOV_HEADER, DATASETS, FHWA_HEADER, SOURCE_COLUMNS
 
 REPO = Path(__file__).resolve().parents[2]
